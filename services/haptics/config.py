@@ -1,0 +1,42 @@
+"""Settings of ``t2h haptics`` (table ``[haptics]``). Defaults are the paper's parameters."""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from services.runtime.config import Frozen, ServiceSettings
+
+
+class HapticsConfig(Frozen):
+    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="sensor ids to combine")
+    alpha: float = Field(1000.0, gt=0, description="gain alpha of f = log10(1+alpha p)/log10(1+alpha) [-] (paper: 1000)")
+    n_reference: int = Field(10, ge=1, le=85, description="frames averaged into the reference image R [frames] (paper: N=10)")
+    k_noise: int = Field(100, ge=1, le=100000, description="frames used to tune the noise threshold eta [frames] (paper: K=100)")
+    c: int = Field(2, ge=1, le=16, description="consecutive binary images multiplied into V [frames] (paper: c=2)")
+    compat: Literal["paper", "authors-code"] = Field(
+        "paper", description="'paper' = Algorithms 1-2 as published; 'authors-code' = the public code's variant")
+    input: Literal["raw", "jpeg"] = Field("raw", description="which tactile stream to read: raw or jpeg")
+    frame_max_age_ms: float = Field(
+        100.0, gt=0, description="a sensor with no frame for this long is stale: p=0, flagged [ms]")
+    hand: Literal["left", "right"] = Field("right", description="controller that vibrates (paper: right)")
+    frequency: float = Field(1.0, ge=0, le=1, description="vibration frequency, normalised [0,1] (authors: 1)")
+    idle_rate_hz: float = Field(20.0, gt=0, le=1000, description="feedback rate when no frames arrive [Hz]")
+    status_rate_hz: float = Field(10.0, gt=0, le=100, description="max calibration-progress rate [Hz]")
+    calibrate_on_start: bool = Field(False, description="calibrate as soon as frames arrive (else wait for B)")
+    calibration_timeout_s: float = Field(
+        5.0, gt=0, description="calibration fails if a sensor sends no frame for this long [s]")
+    publish_contact: bool = Field(True, description="publish per-sensor p on tactile/<sensor>/contact")
+
+    @field_validator("sensors")
+    @classmethod
+    def _ids(cls, v: list[str]) -> list[str]:
+        from schemas.keys import check_id
+
+        if not v or len(set(v)) != len(v):
+            raise ValueError("sensors must be a non-empty list of unique ids")
+        return [check_id(i, "sensor id") for i in v]
+
+
+class HapticsSettings(ServiceSettings):
+    haptics: HapticsConfig = Field(default_factory=HapticsConfig)

@@ -1,0 +1,1 @@
+"""Shared service runtime: config, clock, Zenoh service base, CLI helpers."""

@@ -1,0 +1,59 @@
+"""Command-line plumbing shared by every ``t2h <service>`` subcommand."""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from typing import Callable
+
+from .config import ConfigError, describe, load_settings
+
+LOG_FORMAT = "%(asctime)s %(levelname).1s %(name)s: %(message)s"
+
+
+def setup_logging(level: str = "info") -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), format=LOG_FORMAT, stream=sys.stderr,
+                        force=True)
+
+
+def settings_parser(prog: str, description: str, settings_cls, section: str | None) -> argparse.ArgumentParser:
+    where = f"[{section}] table of" if section else "top level of"
+    epilog = (
+        "Configuration: a TOML file (--config, or $T2H_CONFIG; keys at the top level and in the\n"
+        f"{where} the file), environment variables T2H_<KEY> with __ between levels\n"
+        "(T2H_ZENOH__MODE=client), and --set key=value (highest precedence).\n\n"
+        "Options (key = default  (type)  meaning [unit] (paper value)):\n" + "\n".join(describe(settings_cls))
+    )
+    p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default=os.environ.get("T2H_CONFIG"), help="TOML configuration file")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one option (repeatable), e.g. --set haptics.alpha=500")
+    p.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
+    return p
+
+
+def parse_settings(parser: argparse.ArgumentParser, settings_cls, argv: list[str] | None):
+    args = parser.parse_args(argv)
+    try:
+        settings = load_settings(settings_cls, args.config, args.overrides)
+    except ConfigError as exc:
+        parser.exit(2, f"{parser.prog}: {exc}\n")
+    return args, settings
+
+
+def run_service(prog: str, description: str, settings_cls, service_factory: Callable, section: str | None,
+                argv: list[str] | None) -> int:
+    parser = settings_parser(prog, description, settings_cls, section)
+    args, settings = parse_settings(parser, settings_cls, argv)
+    if args.print_config:
+        print(settings.model_dump_json(indent=2))
+        return 0
+    setup_logging(settings.log_level)
+    try:
+        service = service_factory(settings)
+    except (ValueError, OSError) as exc:  # e.g. a camera that cannot be opened: say so plainly
+        logging.getLogger("t2h").error("%s: %s", prog, exc)
+        return 2
+    return service.run_forever()

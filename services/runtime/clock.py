@@ -1,0 +1,74 @@
+"""One clock for every service.
+
+``speed`` scales every rate and timeout: at ``speed=4`` a 60 Hz loop runs at 240 Hz of wall time and
+a 100 ms watchdog fires after 25 ms of wall time, so the whole system (sensors, haptics, commander,
+world, operators) runs four times faster than real time and stays consistent. Stamps are in
+*simulated* ns: ``epoch + (wall - epoch) * speed``; every process given the same ``epoch_ns`` and
+``speed`` agrees on them. With the defaults (speed 1, epoch 0) this is the wall clock.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+
+class Clock:
+    def __init__(self, speed: float = 1.0, epoch_ns: int = 0):
+        if not speed > 0:
+            raise ValueError("clock speed must be > 0")
+        self.speed = float(speed)
+        self.epoch_ns = int(epoch_ns)
+
+    # -- simulated time ------------------------------------------------------------------------
+    def now_ns(self) -> int:
+        """Simulated time since the Unix epoch, in ns (the stamp put in message headers)."""
+        wall = time.time_ns()
+        if self.speed == 1.0:
+            return wall
+        return self.epoch_ns + int((wall - self.epoch_ns) * self.speed)
+
+    def monotonic(self) -> float:
+        """Simulated monotonic seconds (only differences are meaningful)."""
+        return time.monotonic() * self.speed
+
+    def age_s(self, wall_monotonic: float) -> float:
+        """Simulated seconds since a ``time.monotonic()`` reading."""
+        return (time.monotonic() - wall_monotonic) * self.speed
+
+    # -- waiting -------------------------------------------------------------------------------
+    def to_wall(self, sim_s: float) -> float:
+        return sim_s / self.speed
+
+    def sleep(self, sim_s: float, stop: threading.Event | None = None) -> bool:
+        """Sleep ``sim_s`` simulated seconds; return True if ``stop`` was set meanwhile."""
+        if sim_s <= 0:
+            return bool(stop and stop.is_set())
+        if stop is None:
+            time.sleep(sim_s / self.speed)
+            return False
+        return stop.wait(sim_s / self.speed)
+
+
+class Ticker:
+    """Fixed-rate loop timing in simulated time; counts overruns (a step longer than its period)."""
+
+    def __init__(self, clock: Clock, rate_hz: float):
+        if not rate_hz > 0:
+            raise ValueError("rate must be > 0")
+        self.clock = clock
+        self.period_wall = 1.0 / rate_hz / clock.speed
+        self.next = time.monotonic() + self.period_wall
+        self.overruns = 0
+
+    def wait(self, stop: threading.Event) -> bool:
+        """Wait for the next tick; return True if ``stop`` is set."""
+        now = time.monotonic()
+        delay = self.next - now
+        if delay < 0:
+            self.overruns += 1
+            # Skip the missed ticks instead of bursting to catch up.
+            missed = int(-delay / self.period_wall) + 1
+            self.next += missed * self.period_wall
+            return stop.is_set()
+        self.next += self.period_wall
+        return stop.wait(delay)

@@ -1,0 +1,169 @@
+"""Configuration for every service: pydantic models, TOML file < environment < ``--set`` overrides.
+
+One TOML file can configure a whole deployment: top-level keys (``robot``, ``instance``,
+``[zenoh]``, ``[clock]``) are shared, and each service reads its own table (``[haptics]``,
+``[sensor]``, ...) and ignores the other services' tables.
+
+Environment variables: ``T2H_<PATH>`` with ``__`` between levels, e.g. ``T2H_ZENOH__MODE=client``,
+``T2H_HAPTICS__ALPHA=500``. Command line: ``--set haptics.alpha=500``. Values are parsed as TOML
+values (``500``, ``true``, ``["tcp/10.0.0.2:7447"]``, ``"text"``); anything that does not parse as
+TOML is taken as a plain string.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field
+
+#: Tables a service ignores in a shared deployment file because they belong to other services.
+SERVICE_SECTIONS = {
+    "sensor", "haptics", "quest_bridge", "commander", "autonomy", "world", "operator", "press", "experiment",
+    "demo", "router", "up",
+}
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class ZenohConfig(Frozen):
+    """How the process joins the Zenoh network."""
+
+    mode: Literal["peer", "client", "router"] = Field(
+        "client", description="Zenoh mode; services are clients of a router by default")
+    connect: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="endpoints to connect to, e.g. tcp/10.0.0.2:7447 (the router)")
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on (routers, peers)")
+    multicast: bool = Field(False, description="multicast scouting; off unless asked for")
+    config_file: str | None = Field(None, description="a zenoh JSON5 config file applied first (TLS, auth, ACL)")
+    options: dict[str, str] = Field(
+        default_factory=dict, description="raw zenoh settings, path -> JSON5 value, applied last")
+
+
+class ClockConfig(Frozen):
+    """One clock for every service, so the whole system can run faster than real time."""
+
+    speed: float = Field(1.0, gt=0.0, le=100.0, description="time speed factor [-] (1 = real time)")
+    epoch_ns: int = Field(0, ge=0, description="shared start of simulated time [ns]; 0 = wall clock")
+
+
+class ServiceSettings(Frozen):
+    """Settings shared by every service."""
+
+    robot: str = Field("panda", pattern=r"^[a-z0-9_]{1,64}$", description="robot id (first key chunk after t2h/)")
+    instance: str = Field("", pattern=r"^[a-z0-9_]{0,64}$", description="instance id; default = service name")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+    health_rate_hz: float = Field(1.0, gt=0.0, le=100.0, description="health publication rate [Hz]")
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    clock: ClockConfig = Field(default_factory=ClockConfig)
+
+
+class ConfigError(ValueError):
+    """Bad configuration: unknown key, wrong type or out-of-range value."""
+
+
+def parse_value(raw: str) -> Any:
+    """A TOML value if ``raw`` is one, else the string itself."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def _set_path(tree: dict, path: list[str], value: Any) -> None:
+    node = tree
+    for part in path[:-1]:
+        nxt = node.get(part)
+        if not isinstance(nxt, dict):
+            nxt = {}
+            node[part] = nxt
+        node = nxt
+    node[path[-1]] = value
+
+
+def _field_names(model: type[BaseModel]) -> set[str]:
+    return set(model.model_fields)
+
+
+def load_settings(
+    model: type[BaseModel],
+    config_file: str | os.PathLike | None = None,
+    overrides: list[str] | None = None,
+    env: dict[str, str] | None = None,
+) -> Any:
+    """Build ``model`` from a TOML file, ``T2H_*`` environment variables and ``key=value`` overrides."""
+    data: dict[str, Any] = {}
+    fields = _field_names(model)
+    if config_file:
+        path = Path(config_file)
+        try:
+            raw = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path} not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {path}: {exc}") from None
+        for key, value in raw.items():
+            if key in fields:
+                data[key] = value
+            elif key in SERVICE_SECTIONS:
+                continue  # another service's table
+            else:
+                raise ConfigError(f"config file {path}: unknown key {key!r}")
+    env = os.environ if env is None else env
+    for name, raw_value in sorted(env.items()):
+        if not name.startswith("T2H_") or name in ("T2H_CONFIG",):
+            continue
+        path_parts = name[4:].lower().split("__")
+        if path_parts[0] not in fields:
+            continue  # another service's variable
+        _set_path(data, path_parts, parse_value(raw_value))
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key=value")
+        key, raw_value = item.split("=", 1)
+        parts = key.strip().split(".")
+        if parts[0] not in fields:
+            raise ConfigError(f"--set {key!r}: unknown key (see --help)")
+        _set_path(data, parts, parse_value(raw_value.strip()))
+    try:
+        return model.model_validate(data)
+    except pydantic.ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            lines.append(f"  {loc}: {err['msg']} (got {err.get('input')!r})")
+        raise ConfigError("invalid configuration:\n" + "\n".join(lines)) from None
+
+
+def _type_name(annotation: Any) -> str:
+    origin = typing.get_origin(annotation)
+    if origin is Literal:
+        return "|".join(repr(a) if isinstance(a, str) else str(a) for a in typing.get_args(annotation))
+    if origin is not None:
+        return str(annotation).replace("typing.", "")
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def describe(model: type[BaseModel], prefix: str = "") -> list[str]:
+    """One line per leaf option: ``key = default  (type) description`` for ``--help``."""
+    lines = []
+    for name, info in model.model_fields.items():
+        ann = info.annotation
+        key = f"{prefix}{name}"
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            lines.extend(describe(ann, prefix=key + "."))
+            continue
+        default = info.get_default(call_default_factory=True)
+        lines.append(f"  {key} = {json.dumps(default, default=str)}  ({_type_name(ann)})  {info.description or ''}")
+    return lines
+
+
+def dump(settings: BaseModel) -> str:
+    return json.dumps(settings.model_dump(mode="json"), sort_keys=True)

@@ -1,0 +1,358 @@
+"""The small base every T2H service is built on.
+
+A service:
+- opens its Zenoh session from config (or is handed one, for in-process tests),
+- declares a liveliness token ``t2h/<robot>/alive/<service>/<instance>``,
+- declares its inputs: Zenoh callbacks only copy the payload into a bounded buffer and wake the
+  loop (no decoding, no Zenoh calls, no blocking in a callback),
+- runs its loop on its own thread; decoding happens there, and a bad payload is counted, logged
+  (rate-limited) and dropped,
+- publishes :class:`~schemas.messages.Health` at ``health_rate_hz`` from a second thread,
+- stops cleanly on SIGINT/SIGTERM: loop joined, declarations undeclared, session closed
+  (a never-closed Zenoh session hangs the process at exit).
+"""
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import signal
+import threading
+import time
+from typing import Any, Callable, Generic, TypeVar
+
+import zenoh
+
+from schemas import keys
+from schemas.codec import DecodeError, Message, decode
+from schemas.messages import Header, Health
+
+from .clock import Clock
+from .config import ServiceSettings, ZenohConfig, dump
+from .stats import Counters, LatencyWindow
+
+M = TypeVar("M", bound=Message)
+log = logging.getLogger("t2h")
+
+
+def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
+    """Translate our Zenoh settings into a ``zenoh.Config``."""
+    conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(zc.mode))
+    if zc.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(zc.connect))
+    if zc.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(zc.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast))
+    if zc.mode == "client":
+        # Wait for the router instead of failing: services may start before it.
+        conf.insert_json5("connect/timeout_ms", "-1")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    for path, value in zc.options.items():
+        conf.insert_json5(path, value)
+    return conf
+
+
+def open_session(zc: ZenohConfig) -> zenoh.Session:
+    return zenoh.open(zenoh_config(zc))
+
+
+class Received(Generic[M]):
+    """A decoded sample: the message, its key, and the local ``time.monotonic()`` of arrival."""
+
+    __slots__ = ("msg", "key", "recv_wall")
+
+    def __init__(self, msg: M, key: str, recv_wall: float):
+        self.msg = msg
+        self.key = key
+        self.recv_wall = recv_wall
+
+
+class Input(Generic[M]):
+    """One subscribed key. ``latest``: keep the newest sample only; ``fifo``: keep up to ``depth``."""
+
+    def __init__(self, service: "Service", key: str, model: type[M], qos: keys.QoS, max_age_s: float | None):
+        self.service = service
+        self.key = key
+        self.model = model
+        self.max_age_s = max_age_s
+        self.depth = 1 if qos.buffer == "latest" else qos.depth
+        self._raw: collections.deque = collections.deque(maxlen=self.depth)
+        self.received = 0
+        self.last: Received[M] | None = None
+        self._sub: Any = None
+
+    # Runs on a Zenoh thread: copy and wake, nothing else.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if len(self._raw) == self.depth:
+            self.service.counters.inc("dropped_in")
+        self._raw.append((sample.payload.to_bytes(), str(sample.key_expr), time.monotonic()))
+        self.received += 1
+        self.service._wake.set()
+
+    def take(self) -> list[Received[M]]:
+        """Decode and return every buffered sample (oldest first); bad payloads are dropped."""
+        out: list[Received[M]] = []
+        while True:
+            try:
+                raw, key, t = self._raw.popleft()
+            except IndexError:
+                break
+            self.service.counters.inc("msgs_in")
+            try:
+                msg = decode(raw, self.model)
+            except DecodeError as exc:
+                self.service.decode_error(key, exc)
+                continue
+            rec = Received(msg, key, t)
+            self.last = rec
+            out.append(rec)
+        return out
+
+    def newest(self) -> Received[M] | None:
+        """Decode what is buffered and return the newest valid sample seen so far (may be old)."""
+        self.take()
+        return self.last
+
+    def fresh(self) -> Received[M] | None:
+        """The newest sample if it is younger than ``max_age_s`` (simulated seconds), else None."""
+        rec = self.newest()
+        if rec is None:
+            return None
+        if self.max_age_s is not None and self.service.clock.age_s(rec.recv_wall) > self.max_age_s:
+            return None
+        return rec
+
+    def age_s(self) -> float | None:
+        return None if self.last is None else self.service.clock.age_s(self.last.recv_wall)
+
+
+class Output:
+    """A declared publisher with its own sequence numbers."""
+
+    def __init__(self, service: "Service", key: str, qos: keys.QoS):
+        self.service = service
+        self.key = key
+        self.qos = qos
+        self.seq = 0
+        self._pub = service.session.declare_publisher(key, **qos.publisher_kwargs())
+
+    def header(self, stamp_ns: int | None = None) -> Header:
+        h = Header(seq=self.seq, stamp_ns=self.service.clock.now_ns() if stamp_ns is None else stamp_ns,
+                   source=self.service.instance)
+        self.seq += 1
+        return h
+
+    def put(self, msg: Message) -> None:
+        self._pub.put(msg.encode())
+        self.service.counters.inc("msgs_out")
+
+    def matching(self) -> bool:
+        return bool(self._pub.matching_status.matching)
+
+    def undeclare(self) -> None:
+        try:
+            self._pub.undeclare()
+        except zenoh.ZError:
+            pass
+
+
+class Service:
+    """Base class; subclasses set ``name``, implement :meth:`setup` and :meth:`loop`."""
+
+    name = "service"
+
+    def __init__(self, settings: ServiceSettings, session: zenoh.Session | None = None):
+        self.settings = settings
+        self.robot = settings.robot
+        self.instance = settings.instance or self.name.replace("-", "_")
+        self.clock = Clock(settings.clock.speed, settings.clock.epoch_ns)
+        self.log = logging.getLogger(f"t2h.{self.name}")
+        self.counters = Counters("msgs_in", "msgs_out", "decode_errors", "loop_overruns", "dropped_in")
+        self.latency: dict[str, LatencyWindow] = {}
+        self.flags: list[str] = []  # replaced atomically by the loop; read by the health thread
+        self.state = "starting"
+        self._session_owned = session is None
+        self.session: zenoh.Session | None = session
+        self._inputs: list[Input] = []
+        self._outputs: list[Output] = []
+        self._decls: list[Any] = []
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._started_wall = time.monotonic()
+        self._last_decode_log = 0.0
+        self.error: BaseException | None = None
+
+    # ---- declarations (call from setup) -------------------------------------------------------
+    def subscribe(self, key: str, model: type[M], qos: keys.QoS, max_age_s: float | None = None) -> Input[M]:
+        inp: Input[M] = Input(self, key, model, qos, max_age_s)
+        inp._sub = self.session.declare_subscriber(key, inp._on_sample)
+        self._inputs.append(inp)
+        return inp
+
+    def publisher(self, key: str, qos: keys.QoS) -> Output:
+        out = Output(self, key, qos)
+        self._outputs.append(out)
+        return out
+
+    def queryable(self, key: str, depth: int = 16) -> Any:
+        """A queryable whose queries are read from the loop with ``try_recv()`` (reply there)."""
+        q = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(depth))
+        self._decls.append(q)
+        return q
+
+    def latency_window(self, name: str) -> LatencyWindow:
+        return self.latency.setdefault(name, LatencyWindow())
+
+    def decode_error(self, key: str, exc: Exception) -> None:
+        self.counters.inc("decode_errors")
+        now = time.monotonic()
+        if now - self._last_decode_log > 1.0:  # rate-limited: a flood of garbage must not flood the log
+            self._last_decode_log = now
+            self.log.warning("dropped bad payload on %s: %s (%d so far)", key, exc, self.counters.get("decode_errors"))
+
+    # ---- hooks ----------------------------------------------------------------------------
+    def setup(self) -> None:
+        """Declare inputs, outputs and queryables."""
+
+    def loop(self) -> None:
+        """The service's work; return when :meth:`stopping` is True."""
+        while not self.wait(1.0):
+            pass
+
+    def teardown(self) -> None:
+        """Release hardware; runs after the loop has ended, before the session closes."""
+
+    def health_extra(self) -> tuple[dict[str, int], dict[str, float]]:
+        """Service-specific counters and latency figures for the health message."""
+        return {}, {}
+
+    # ---- helpers for loops ---------------------------------------------------------------
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def wait(self, sim_s: float) -> bool:
+        """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping."""
+        if self._stop.is_set():
+            return True
+        self._wake.wait(self.clock.to_wall(sim_s))
+        self._wake.clear()
+        return self._stop.is_set()
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def start(self) -> "Service":
+        if self.session is None:
+            self.session = open_session(self.settings.zenoh)
+        self.log.info("starting %s/%s with %s", self.name, self.instance, dump(self.settings))
+        self._token = self.session.liveliness().declare_token(keys.alive(self.robot, self.name.replace("-", "_"), self.instance))
+        self._health = self.publisher(keys.health(self.robot, self.name.replace("-", "_"), self.instance), keys.HEALTH)
+        try:
+            self.setup()
+        except BaseException:
+            self.stop()
+            raise
+        self.state = "ok"
+        for target, tname in ((self._run_loop, "loop"), (self._run_health, "health")):
+            t = threading.Thread(target=target, name=f"{self.name}-{tname}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def _run_loop(self) -> None:
+        try:
+            self.loop()
+        except BaseException as exc:  # a crashed loop must still stop the process cleanly
+            self.error = exc
+            self.log.exception("loop of %s failed", self.name)
+        finally:
+            self._stop.set()
+
+    def _run_health(self) -> None:
+        period = 1.0 / self.settings.health_rate_hz
+        while not self._stop.wait(self.clock.to_wall(period)):
+            try:
+                self._health.put(self.health_message())
+            except Exception:  # never let health reporting kill the service
+                self.log.exception("health publication failed")
+
+    def health_message(self) -> Health:
+        counters = self.counters.snapshot()
+        extra_c, extra_l = self.health_extra()
+        counters.update(extra_c)
+        lat: dict[str, float] = {}
+        for name, win in self.latency.items():
+            for stat, v in win.summary().items():
+                lat[f"{name}_{stat}"] = v
+        lat.update(extra_l)
+        flags = list(self.flags)
+        return Health(
+            header=self._health.header(),
+            service=self.name.replace("-", "_"),
+            instance=self.instance,
+            state="degraded" if flags else self.state,
+            uptime_s=self.clock.age_s(self._started_wall),
+            counters=counters,
+            latency_ms=lat,
+            flags=flags,
+        )
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the loop, undeclare everything and close the session (if we opened it)."""
+        self.state = "stopping"
+        self._stop.set()
+        self._wake.set()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(timeout_s)
+        try:
+            self.teardown()
+        except Exception:
+            self.log.exception("teardown of %s failed", self.name)
+        for inp in self._inputs:
+            try:
+                inp._sub.undeclare()
+            except Exception:
+                pass
+        for out in self._outputs:
+            out.undeclare()
+        for d in self._decls:
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        if getattr(self, "_token", None) is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+            self._token = None
+        if self._session_owned and self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def run_forever(self) -> int:
+        """Run until SIGINT/SIGTERM or until the loop ends; returns the process exit code."""
+        def _on_signal(signum, _frame):
+            self.log.info("received %s, stopping", signal.Signals(signum).name)
+            self._stop.set()
+            self._wake.set()
+
+        signal.signal(signal.SIGINT, _on_signal)
+        signal.signal(signal.SIGTERM, _on_signal)
+        try:
+            self.start()
+        except (ValueError, OSError, RuntimeError) as exc:
+            self.log.error("%s could not start: %s", self.name, exc)
+            return 2
+        while not self._stop.wait(0.2):
+            pass
+        self.stop()
+        self.log.info("%s stopped", self.name)
+        return 1 if self.error else 0
+
+
+def run_in_thread(fn: Callable[[], Any], name: str) -> threading.Thread:
+    t = threading.Thread(target=fn, name=name, daemon=True)
+    t.start()
+    return t

@@ -1,0 +1,42 @@
+"""Fixtures: an in-process Zenoh router on a free loopback port, client sessions, settings builders."""
+from __future__ import annotations
+
+import pytest
+
+from services.runtime.config import ZenohConfig, load_settings
+from services.runtime.service import open_session
+
+from .util import free_port
+
+
+@pytest.fixture
+def router():
+    """A Zenoh router listening on 127.0.0.1:<free port>; yields its endpoint string."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    session = open_session(ZenohConfig(mode="router", listen=[endpoint], connect=[]))
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def zsession(router):
+    """A client session connected to the test router (the test's own eyes and hands)."""
+    s = open_session(ZenohConfig(mode="client", connect=[router]))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def make_settings(router):
+    """Build a service's settings connected to the test router: make_settings(Model, 'a.b=1', ...)."""
+    def _make(model, *overrides: str, speed: float | None = None):
+        extra = [f'zenoh.connect=["{router}"]']
+        if speed is not None:
+            extra.append(f"clock.speed={speed}")
+        return load_settings(model, overrides=extra + list(overrides), env={})
+    return _make
