@@ -28,6 +28,8 @@ class PressConfig(Frozen):
     rest_s: float = Field(2.0, ge=0, description="rest after the release [s]")
     cycles: int = Field(1, ge=1, description="press-and-release cycles")
     depth_mm: float = Field(0.8, gt=0, le=5, description="full contact depth [mm]")
+    depth_steps_mm: list[float] = Field(
+        default_factory=list, description="if set, cycle i presses to depth_steps_mm[i % len] instead [mm]")
     radius_mm: float = Field(8.0, gt=0, le=500, description="object curvature radius [mm]")
     shape: Literal["sphere", "cylinder", "box"] = Field("sphere", description="object shape")
     exit_when_done: bool = Field(True, description="stop the process after the last cycle")
@@ -46,7 +48,8 @@ def depth_at(cfg: PressConfig, t: float) -> float | None:
     if t >= cycle * cfg.cycles:
         return None
     u = t % cycle
-    d = cfg.depth_mm / 1000.0
+    steps = cfg.depth_steps_mm
+    d = (steps[int(t // cycle) % len(steps)] if steps else cfg.depth_mm) / 1000.0
     if u < cfg.ramp_s:
         return d * u / cfg.ramp_s
     if u < cfg.ramp_s + cfg.hold_s:

@@ -1,0 +1,270 @@
+"""``t2h demo``: the tactile-to-haptic loop on simulated hardware, as separate processes.
+
+Starts a Zenoh router, the sensor service (sim driver, two DIGIT-like gels), the haptics service
+and a scripted press-and-release of a simulated object (three presses of growing depth), each as
+its own ``t2h`` process on loopback. It calibrates through the haptics service's queryable (as a
+script would), shows progress while it runs, finishes by itself in about a minute, prints a
+summary (frames, calibration, peak f, frame-to-feedback latency p50/p99 measured at the
+receiver) and writes a plot of f over time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from schemas import keys
+from schemas.codec import DecodeError, decode
+from schemas.messages import CalibrationStatus, HapticFeedback, Health, SimContact
+from services.runtime.config import ZenohConfig
+from services.runtime.launcher import ProcessGroup, free_port
+from services.runtime.service import open_session
+
+ROBOT = "panda"
+
+
+class Recorder:
+    """Collects what the demo shows (callbacks only decode and append)."""
+
+    def __init__(self, session):
+        self.t0 = time.monotonic()
+        self.feedback: list[tuple[float, HapticFeedback, float]] = []  # (t, msg, latency_ms)
+        self.depth: list[tuple[float, float]] = []
+        self.health: dict[str, Health] = {}
+        self.status: CalibrationStatus | None = None
+        self.errors = 0
+        self._subs = [
+            session.declare_subscriber(keys.haptic_feedback(ROBOT), self._on_feedback),
+            session.declare_subscriber(keys.sim_contact(ROBOT, "left"), self._on_contact),
+            session.declare_subscriber(keys.health_all(ROBOT), self._on_health),
+            session.declare_subscriber(keys.calibration_status(ROBOT), self._on_status),
+        ]
+
+    def _on_feedback(self, sample):
+        now_ns = time.time_ns()
+        try:
+            msg = decode(sample.payload.to_bytes(), HapticFeedback)
+        except DecodeError:
+            self.errors += 1
+            return
+        lat = (now_ns - max(msg.frame_stamps_ns.values())) / 1e6 if msg.frame_stamps_ns else float("nan")
+        self.feedback.append((time.monotonic() - self.t0, msg, lat))
+
+    def _on_contact(self, sample):
+        try:
+            self.depth.append((time.monotonic() - self.t0, decode(sample.payload.to_bytes(), SimContact).depth_m))
+        except DecodeError:
+            self.errors += 1
+
+    def _on_health(self, sample):
+        try:
+            h = decode(sample.payload.to_bytes(), Health)
+            self.health[h.service] = h
+        except DecodeError:
+            self.errors += 1
+
+    def _on_status(self, sample):
+        try:
+            self.status = decode(sample.payload.to_bytes(), CalibrationStatus)
+        except DecodeError:
+            self.errors += 1
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+class Progress:
+    def __init__(self, total_s: float, stream=sys.stderr):
+        self.total, self.stream = total_s, stream
+        self.tty = stream.isatty()
+        self._last_line = 0.0
+
+    def show(self, elapsed: float, phase: str, f: float):
+        frac = min(1.0, elapsed / self.total)
+        bar = "#" * int(frac * 30)
+        fbar = "|" * int(f * 20)
+        line = f"[{bar:<30}] {elapsed:5.1f}/{self.total:.0f} s  {phase:<28} f={f:4.2f} {fbar:<20}"
+        if self.tty:
+            self.stream.write("\r" + line)
+            self.stream.flush()
+        elif elapsed - self._last_line >= 5.0:
+            self._last_line = elapsed
+            print(line, file=self.stream, flush=True)
+
+    def done(self):
+        if self.tty:
+            self.stream.write("\n")
+
+
+def plot(rec: Recorder, path: Path, cal_span: tuple[float, float] | None, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([x[0] for x in rec.feedback])
+    f = np.array([x[1].amplitude for x in rec.feedback])
+    p = np.array([x[1].p for x in rec.feedback])
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, gridspec_kw={"height_ratios": [1, 2]})
+    if rec.depth:
+        td = np.array([d[0] for d in rec.depth])
+        dd = np.array([d[1] for d in rec.depth]) * 1000
+        ax0.plot(td, dd, color="tab:gray")
+    ax0.set_ylabel("press depth [mm]")
+    ax0.set_title(title)
+    ax0.set_ylim(bottom=-0.05)
+    ax1.plot(t, f, label="haptic feedback f", color="tab:red")
+    ax1.plot(t, p, label="variation ratio p (mean of sensors)", color="tab:blue", alpha=0.6)
+    for ax in (ax0, ax1):
+        if cal_span:
+            ax.axvspan(*cal_span, color="gold", alpha=0.3, label="calibration" if ax is ax1 else None)
+        ax.grid(alpha=0.3)
+    ax1.set_ylim(-0.02, 1.02)
+    ax1.set_xlabel("time [s]")
+    ax1.set_ylabel("f, p")
+    ax1.legend(loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_tactile_demo(out: Path, seed: int = 0, quick: bool = False) -> dict:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {"T2H_ZENOH__CONNECT": json.dumps([endpoint]), "T2H_ROBOT": ROBOT}
+    group = ProcessGroup(out / "logs", env)
+    ramp, hold, rest, cycles = (1.0, 1.0, 1.0, 2) if quick else (3.0, 5.0, 4.0, 3)
+    press_cfg = ["--set", "press.start_delay_s=3", "--set", f"press.ramp_s={ramp}", "--set", f"press.hold_s={hold}",
+                 "--set", f"press.rest_s={rest}", "--set", f"press.cycles={cycles}",
+                 "--set", "press.depth_steps_mm=[0.3, 0.7, 1.2]"]
+    press_total = 3 + cycles * (2 * ramp + hold + rest)
+    total = 6 + press_total + 1
+    progress = Progress(total)
+    summary: dict = {}
+    session = None
+    rec = None
+    cal_span = None
+    try:
+        group.start("router", ["router", "--set", f'zenoh.listen=["{endpoint}"]'])
+        session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
+        rec = Recorder(session)
+        group.start("sensor", ["sensor", "--set", f"sensor.sim_seed={seed}"])
+        group.start("haptics", ["haptics"])
+        t0 = time.monotonic()
+
+        def elapsed():
+            return time.monotonic() - t0
+
+        def last_f():
+            return rec.feedback[-1][1].amplitude if rec.feedback else 0.0
+
+        def check_children():
+            dead = group.dead()
+            if dead:
+                raise RuntimeError(f"{dead[0].name} exited early (code {dead[0].proc.returncode}):\n{dead[0].tail()}")
+
+        # 1. wait for both sensors' frames to reach the haptics service
+        while not (rec.feedback and not rec.feedback[-1][1].stale_sensors):
+            check_children()
+            if elapsed() > 60:
+                raise RuntimeError("no tactile frames reached the haptics service within 60 s")
+            progress.show(elapsed(), "starting services", 0.0)
+            time.sleep(0.1)
+        # 2. calibrate (nothing touches the gels yet), through the queryable
+        cal_start = time.monotonic() - rec.t0
+        result: list = []
+        th = threading.Thread(target=lambda: result.extend(session.get(keys.calibrate(ROBOT), timeout=20.0)), daemon=True)
+        th.start()
+        while th.is_alive():
+            prog = rec.status.progress if rec.status and rec.status.state == "calibrating" else 0.0
+            progress.show(elapsed(), f"calibrating {prog * 100:3.0f}%", last_f())
+            time.sleep(0.1)
+        if not result or result[0].ok is None:
+            raise RuntimeError("calibration query got no answer")
+        status = decode(result[0].ok.payload.to_bytes(), CalibrationStatus)
+        if status.state != "calibrated":
+            raise RuntimeError(f"calibration failed: {status.message}")
+        cal_span = (cal_start, time.monotonic() - rec.t0)
+        # 3. press and release, three times, deeper each time
+        press_start = elapsed()
+        press = group.start("press", ["press", *press_cfg])
+        while press.alive():
+            check_children() if press.alive() else None
+            phase = "pressing" if rec.depth and rec.depth[-1][1] > 0 else "resting"
+            progress.show(elapsed(), f"{phase} (script {elapsed() - press_start:4.1f} s)", last_f())
+            time.sleep(0.1)
+        time.sleep(1.0)
+        progress.show(elapsed(), "done", last_f())
+        progress.done()
+        lat = np.array([x[2] for x in rec.feedback if x[1].state == "active" and np.isfinite(x[2])])
+        sensor_h = rec.health.get("sensor")
+        summary = {
+            "duration_s": round(elapsed(), 1),
+            "frames": {s: sensor_h.counters.get(f"{s}_frames", 0) for s in ("left", "right")} if sensor_h else {},
+            "calibration": {"state": status.state, "duration_s": round(cal_span[1] - cal_span[0], 2),
+                            "eta": {s: round(c.eta, 4) for s, c in status.sensors.items() if c.eta is not None}},
+            "feedback_messages": len(rec.feedback),
+            "peak_f": round(max(x[1].amplitude for x in rec.feedback), 3),
+            "peak_p": round(max(x[1].p for x in rec.feedback), 4),
+            "latency_frame_to_feedback_ms": {
+                "p50": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
+                "p99": round(float(np.percentile(lat, 99)), 2) if len(lat) else None,
+                "samples": int(len(lat)),
+            },
+            "decode_errors": {k: h.counters.get("decode_errors", 0) for k, h in rec.health.items()},
+        }
+    finally:
+        if rec is not None:
+            rec.close()
+        if session is not None:
+            session.close()
+        codes = group.stop()
+        summary["exit_codes"] = codes
+    plot_path = out / "feedback.png"
+    plot(rec, plot_path, cal_span, "T2H demo: simulated DIGITs pressed three times, haptic feedback f")
+    summary["plot"] = str(plot_path)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def print_summary(s: dict) -> None:
+    print("\nT2H demo summary (simulated sensors and object)")
+    print(f"  duration            {s['duration_s']} s")
+    print(f"  frames published    " + ", ".join(f"{k}: {v}" for k, v in s["frames"].items()))
+    c = s["calibration"]
+    print(f"  calibration         {c['state']} in {c['duration_s']} s, eta " +
+          ", ".join(f"{k}={v}" for k, v in c["eta"].items()))
+    print(f"  peak feedback f     {s['peak_f']} (peak p {s['peak_p']})")
+    lat = s["latency_frame_to_feedback_ms"]
+    print(f"  frame -> feedback   p50 {lat['p50']} ms, p99 {lat['p99']} ms ({lat['samples']} samples, "
+          "measured at the receiver)")
+    print(f"  decode errors       {s['decode_errors']}")
+    print(f"  processes exited    {s['exit_codes']}")
+    print(f"  plot                {s['plot']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="t2h demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="out/demo", help="folder for the plot, summary.json and process logs")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensors")
+    p.add_argument("--quick", action="store_true", help="a short run (two shallow presses, ~15 s) for CI")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    try:
+        summary = run_tactile_demo(out, seed=args.seed, quick=args.quick)
+    except KeyboardInterrupt:
+        print("\ninterrupted; every process stopped", file=sys.stderr)
+        return 130
+    except RuntimeError as exc:
+        print(f"\nt2h demo failed: {exc}", file=sys.stderr)
+        return 1
+    print_summary(summary)
+    bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
+    return 1 if bad else 0

@@ -1,0 +1,87 @@
+"""Configuration: TOML file < environment < --set, unknown keys rejected, --help documents every option."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from services.haptics.config import HapticsSettings
+from services.runtime.config import ConfigError, load_settings, parse_value
+from services.sensor.config import SensorSettings
+
+from .util import ROOT
+
+
+def test_defaults_are_the_papers_parameters():
+    s = load_settings(HapticsSettings, env={})
+    h = s.haptics
+    assert (h.alpha, h.n_reference, h.k_noise, h.c) == (1000.0, 10, 100, 2)
+    assert s.zenoh.multicast is False
+
+
+def test_precedence_file_env_set(tmp_path):
+    f = tmp_path / "t2h.toml"
+    f.write_text('robot = "fr3"\n[zenoh]\nmode = "peer"\n[haptics]\nalpha = 10\nc = 3\n[sensor]\nfps = 30\n')
+    s = load_settings(HapticsSettings, f, env={})
+    assert (s.robot, s.zenoh.mode, s.haptics.alpha, s.haptics.c) == ("fr3", "peer", 10.0, 3)
+    s = load_settings(HapticsSettings, f, env={"T2H_HAPTICS__ALPHA": "20", "T2H_SENSOR__FPS": "15"})
+    assert s.haptics.alpha == 20.0
+    s = load_settings(HapticsSettings, f, ["haptics.alpha=30", 'zenoh.connect=["tcp/10.0.0.2:7447"]'],
+                      env={"T2H_HAPTICS__ALPHA": "20"})
+    assert s.haptics.alpha == 30.0 and s.zenoh.connect == ["tcp/10.0.0.2:7447"]
+    # the [sensor] table belongs to another service and is ignored here, but read by the sensor service
+    assert load_settings(SensorSettings, f, env={}).sensor.fps == 30
+
+
+@pytest.mark.parametrize("override", [
+    "haptics.alpha=-1",          # out of range
+    "haptics.c=0",
+    "haptics.compat=fancy",     # not a choice
+    "haptics.nope=1",           # unknown key
+    "nope=1",
+    "haptics.sensors=[]",
+    'haptics.sensors=["a/b"]',
+    "robot=Bad/Id",
+    "missing_equals",
+])
+def test_bad_values_raise_config_error(override):
+    with pytest.raises(ConfigError):
+        load_settings(HapticsSettings, overrides=[override], env={})
+
+
+def test_bad_file(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("this is = = not toml")
+    with pytest.raises(ConfigError):
+        load_settings(HapticsSettings, f, env={})
+    f.write_text("unknown_top = 1\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_settings(HapticsSettings, f, env={})
+    with pytest.raises(ConfigError, match="not found"):
+        load_settings(HapticsSettings, tmp_path / "missing.toml", env={})
+
+
+def test_parse_value():
+    assert parse_value("3") == 3 and parse_value("true") is True and parse_value("[1, 2]") == [1, 2]
+    assert parse_value("client") == "client" and parse_value('"x"') == "x"
+
+
+@pytest.mark.parametrize("cmd, must", [
+    ("haptics", ["haptics.alpha = 1000.0", "paper: 1000", "haptics.n_reference = 10", "haptics.k_noise = 100",
+                 "haptics.c = 2", "[ms]", "zenoh.mode"]),
+    ("sensor", ["sensor.fps = 60.0", "[Hz]", "sensor.driver", "sensor.crop_left_px"]),
+])
+def test_help_documents_every_option(cmd, must):
+    out = subprocess.run([sys.executable, "-m", "services.cli", cmd, "--help"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    for text in must:
+        assert text in out.stdout, text
+
+
+def test_bad_option_exits_2_with_a_clear_message():
+    out = subprocess.run([sys.executable, "-m", "services.cli", "haptics", "--set", "haptics.alpha=-5"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "haptics.alpha" in out.stderr and "Traceback" not in out.stderr

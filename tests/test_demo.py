@@ -1,0 +1,29 @@
+"""`t2h demo --quick`: the whole first loop as separate processes, summary and plot produced."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from .util import ROOT
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(180)
+def test_quick_demo_runs_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--quick", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=170)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "T2H demo summary" in r.stdout
+    s = json.loads((out / "summary.json").read_text())
+    assert s["calibration"]["state"] == "calibrated"
+    assert s["peak_f"] > 0.4
+    assert all(v > 100 for v in s["frames"].values())
+    assert s["latency_frame_to_feedback_ms"]["samples"] > 100
+    assert set(s["exit_codes"].values()) == {0}
+    png = (out / "feedback.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert (out / "logs" / "haptics.log").exists()
