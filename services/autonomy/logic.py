@@ -1,0 +1,191 @@
+"""Algorithm 3 (partial autonomy for slip prevention) as pure logic: no Zenoh, no clock.
+
+The service feeds it what it knows (per-sensor touch p against the background and eta from the
+haptics service, tactile frames, whether the robot allows autonomy, whether any input is stale)
+and publishes what it returns. One detector implementation: :class:`VariationDetector` from the
+haptics service, used here with the *slippage* reference image R̄ instead of the background.
+
+States:
+- ``disabled``: switched off (config, controller button, query);
+- ``idle``: waiting for touch on both sensors (p1 > eps_t and p2 > eps_t) with autonomy allowed;
+- ``referencing``: collecting N frames per sensor for the slippage references R̄^s;
+- ``monitoring``: p̄^s against R̄^s each frame; p̄^s > zeta on either sensor is a slip: request a
+  tightening of delta_s, #slip += 1, zeta = 2^#slip eps_t, then new references;
+- ``tightening``: waiting for the gripper to finish the requested tightening before the new
+  references (a reference taken while the fingers move would capture the motion);
+- ``stale``: an input went stale: deactivated, never acts; back to ``idle`` when data returns.
+
+Opening the gripper (the operator's side trigger; the commander then reports autonomy not
+allowed) deactivates it; the next grasp starts again at #slip = 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.haptics.detector import ReferenceAccumulator, VariationDetector
+
+
+@dataclass(frozen=True)
+class AutonomyParams:
+    eps_t: float = 0.01
+    n_reference: int = 10
+    c: int = 2
+    delta_s_m: float = 0.001
+    max_slips: int = 10
+
+
+@dataclass
+class Slip:
+    sensor_id: str
+    p_bar: float
+    zeta: float
+    slip_count: int
+    stamp_ns: int
+
+
+@dataclass
+class SensorSlipState:
+    eta: float | None = None
+    touch_p: float = 0.0
+    acc: ReferenceAccumulator | None = None
+    detector: VariationDetector | None = None
+    p_bar: float = 0.0
+
+
+@dataclass
+class SlipPrevention:
+    sensors: list[str]
+    params: AutonomyParams = field(default_factory=AutonomyParams)
+    enabled: bool = True
+
+    def __post_init__(self):
+        self.s: dict[str, SensorSlipState] = {sid: SensorSlipState() for sid in self.sensors}
+        self.state = "idle" if self.enabled else "disabled"
+        self.slip_count = 0
+        self.grasp_id = 0
+        self.message = ""
+        self.tighten_requested_at_width: float | None = None
+        self._allowed = True
+        self._fresh = True
+        self._gave_up_grasp: int | None = None
+
+    # ---- derived -----------------------------------------------------------------------------
+    @property
+    def zeta(self) -> float:
+        """zeta = 2^#slip * eps_t (Algorithm 3, lines 5 and 14)."""
+        return min(1.0, (2 ** self.slip_count) * self.params.eps_t)
+
+    @property
+    def active(self) -> bool:
+        return self.state in ("referencing", "monitoring", "tightening")
+
+    # ---- control -----------------------------------------------------------------------------
+    def set_enabled(self, enabled: bool) -> None:
+        if enabled == self.enabled:
+            return
+        self.enabled = enabled
+        self._deactivate("disabled" if not enabled else "idle", "disabled" if not enabled else "enabled")
+
+    def _deactivate(self, state: str, why: str) -> None:
+        for st in self.s.values():
+            st.acc, st.detector, st.p_bar = None, None, 0.0
+        self.slip_count = 0
+        self.state = state
+        self.message = why
+        self.tighten_requested_at_width = None
+
+    def _start_references(self) -> None:
+        for st in self.s.values():
+            st.acc = ReferenceAccumulator(self.params.n_reference)
+            st.detector = None
+        self.state = "referencing"
+
+    # ---- inputs ------------------------------------------------------------------------------
+    def on_inputs(self, *, fresh: bool, allowed: bool, grasp_id: int, why_stale: str = "") -> None:
+        """Called every loop with the freshness of every input and the commander's permission."""
+        self._allowed, self._fresh = allowed, fresh
+        if not self.enabled:
+            return
+        if not fresh:
+            if self.state != "stale":
+                self._deactivate("stale", f"stale input: {why_stale}; deactivated")
+            return
+        if self.state == "stale":
+            self._deactivate("idle", "inputs fresh again; waiting for two-sided touch")
+        if not allowed:
+            if self.active:
+                self._deactivate("idle", "gripper opened by the operator; deactivated until the next grasp")
+            return
+        if grasp_id != self.grasp_id:
+            if self.active:
+                self._deactivate("idle", f"new grasp {grasp_id}")
+            self.grasp_id = grasp_id
+
+    def on_contact(self, sensor_id: str, p: float, eta: float | None) -> None:
+        """The haptics service's p^s (against the background) and eta^s for one sensor."""
+        st = self.s.get(sensor_id)
+        if st is None:
+            return
+        st.touch_p = p
+        if eta is not None:
+            st.eta = eta
+        if self.active and all(x.touch_p <= self.params.eps_t for x in self.s.values()):
+            self._deactivate("idle", "contact lost on both sensors; waiting for the next grasp")
+            return
+        if self.state == "idle" and self.enabled and self._allowed and self._fresh \
+                and self._gave_up_grasp != self.grasp_id and all(
+                x.touch_p > self.params.eps_t and x.eta is not None for x in self.s.values()):
+            self.slip_count = 0
+            self.message = "touch on both sensors: taking slippage references"
+            self._start_references()
+
+    def on_gripper(self, width_m: float, speed_mps: float) -> None:
+        """While tightening, wait until the gripper has moved and stopped, then re-reference."""
+        if self.state != "tightening":
+            return
+        start = self.tighten_requested_at_width
+        moved = start is None or abs(start - width_m) >= 0.5 * self.params.delta_s_m
+        if moved and abs(speed_mps) < 1e-4:
+            self.message = "tightened: taking new slippage references"
+            self._start_references()
+
+    def tightening_timeout(self) -> None:
+        """The gripper did not report the tightening in time (e.g. it is blocked): re-reference anyway."""
+        if self.state == "tightening":
+            self.message = "tightening not observed in time: taking new slippage references"
+            self._start_references()
+
+    def on_frame(self, sensor_id: str, image: np.ndarray, stamp_ns: int, gripper_width_m: float | None = None
+                 ) -> Slip | None:
+        """One tactile frame; returns a :class:`Slip` when one is detected (request a tightening)."""
+        st = self.s.get(sensor_id)
+        if st is None or not self.enabled:
+            return None
+        if self.state == "referencing" and st.acc is not None and st.detector is None:
+            if st.acc.add(image):
+                det = VariationDetector(c=self.params.c)
+                det.set_eta(st.eta)
+                det.set_reference(st.acc)
+                st.detector = det
+            if all(x.detector is not None for x in self.s.values()):
+                self.state = "monitoring"
+                self.message = f"monitoring (#slip={self.slip_count}, zeta={self.zeta:.3f})"
+            return None
+        if self.state != "monitoring" or st.detector is None:
+            return None
+        st.p_bar = st.detector.step(image)
+        zeta = self.zeta
+        if st.p_bar > zeta:
+            if self.slip_count >= self.params.max_slips:
+                self._gave_up_grasp = self.grasp_id
+                self._deactivate("idle", f"{self.slip_count} slips in this grasp: giving up until the next grasp")
+                return None
+            self.slip_count += 1
+            slip = Slip(sensor_id, st.p_bar, zeta, self.slip_count, stamp_ns)
+            self.state = "tightening"
+            self.tighten_requested_at_width = gripper_width_m
+            self.message = f"slip on {sensor_id}: p_bar={st.p_bar:.4f} > zeta={zeta:.3f}; tightening"
+            return slip
+        return None

@@ -1,0 +1,178 @@
+"""``t2h autonomy``: slip-prevention partial autonomy (Algorithm 3) over Zenoh.
+
+Inputs: tactile frames of both sensors (latest value, max age), the haptics service's per-sensor
+contact (p against the background, for activation, and eta, so the detector uses the same
+threshold), the commander's robot state (autonomy allowed, grasp id, gripper width and speed),
+enable/disable/toggle requests (subscriber and queryable). Outputs: grasp-tightening requests,
+slip events, its state (on change and at 10 Hz).
+
+Never acts on stale data: if frames, contact or robot state are older than their max age the
+autonomy deactivates and says so in its state.
+"""
+from __future__ import annotations
+
+import time
+
+from pydantic import Field
+
+from schemas import keys
+from schemas.codec import DecodeError, decode
+from schemas.messages import (AutonomyEnable, AutonomyState, GraspTighten, RobotState, SensorContact, SlipEvent,
+                              TactileFrame)
+from services.runtime.cli import run_service
+from services.runtime.config import Frozen, ServiceSettings
+from services.runtime.images import frame_to_array
+from services.runtime.service import Service
+
+from .logic import AutonomyParams, SlipPrevention
+
+
+class AutonomyConfig(Frozen):
+    enabled: bool = Field(True, description="partial autonomy on at start (toggle at runtime: button or query)")
+    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="the two finger sensors")
+    eps_t: float = Field(0.01, gt=0, lt=1, description="touch threshold eps_t on p [-] (paper: 0.01)")
+    n_reference: int = Field(10, ge=1, le=85, description="frames in each slippage reference [frames] (paper: N=10)")
+    c: int = Field(2, ge=1, le=16, description="consecutive binary images in V [frames] (paper: c=2)")
+    delta_s_m: float = Field(0.001, gt=0, le=0.01, description="grasp tightening per slip [m] (paper: 0.001)")
+    max_slips: int = Field(10, ge=1, description="give up after this many slips in one grasp (safety cap)")
+    input: str = Field("raw", pattern="^(raw|jpeg)$", description="tactile stream: raw or jpeg")
+    frame_max_age_ms: float = Field(100.0, gt=0, description="tactile frames older than this are stale [ms]")
+    contact_max_age_ms: float = Field(150.0, gt=0, description="haptics contact older than this is stale [ms]")
+    robot_max_age_ms: float = Field(100.0, gt=0, description="robot state older than this is stale [ms]")
+    tighten_timeout_ms: float = Field(1000.0, gt=0, description="re-reference anyway if the tightening is not seen [ms]")
+    state_rate_hz: float = Field(10.0, gt=0, le=200, description="state publication rate [Hz]")
+
+
+class AutonomySettings(ServiceSettings):
+    autonomy: AutonomyConfig = Field(default_factory=AutonomyConfig)
+
+
+class AutonomyService(Service):
+    name = "autonomy"
+
+    def setup(self) -> None:
+        cfg = self.cfg = self.settings.autonomy
+        params = AutonomyParams(cfg.eps_t, cfg.n_reference, cfg.c, cfg.delta_s_m, cfg.max_slips)
+        self.logic = SlipPrevention(list(cfg.sensors), params, enabled=cfg.enabled)
+        key_fn = keys.tactile_frame if cfg.input == "raw" else keys.tactile_jpeg
+        self.frames = {s: self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, cfg.frame_max_age_ms / 1000)
+                       for s in cfg.sensors}
+        self.contacts = {s: self.subscribe(keys.tactile_contact(self.robot, s), SensorContact, keys.STATE,
+                                           cfg.contact_max_age_ms / 1000) for s in cfg.sensors}
+        self.robot_in = self.subscribe(keys.robot_state(self.robot), RobotState, keys.STATE, cfg.robot_max_age_ms / 1000)
+        self.enable_in = self.subscribe(keys.autonomy_enable(self.robot), AutonomyEnable, keys.REQUEST)
+        self.enable_q = self.queryable(keys.autonomy_enable(self.robot))
+        self.out_tighten = self.publisher(keys.grasp_tighten(self.robot), keys.REQUEST)
+        self.out_slip = self.publisher(keys.slip_event(self.robot), keys.EVENT)
+        self.out_state = self.publisher(keys.autonomy_state(self.robot), keys.STATE)
+        self.slips_total = 0
+        self._tighten_wall: float | None = None
+        self._last_state_key = None
+        self._last_state_wall = 0.0
+
+    def apply(self, action: str) -> None:
+        enabled = {"enable": True, "disable": False, "toggle": not self.logic.enabled}[action]
+        self.logic.set_enabled(enabled)
+        self.log.info("autonomy %s (%s)", "enabled" if enabled else "disabled", action)
+
+    def handle_enable(self) -> None:
+        for rec in self.enable_in.take():
+            self.apply(rec.msg.action)
+        while True:
+            q = self.enable_q.try_recv()
+            if q is None:
+                break
+            self.counters.inc("msgs_in")
+            raw = q.payload.to_bytes() if q.payload is not None else b""
+            if raw:
+                try:
+                    self.apply(decode(raw, AutonomyEnable).action)
+                except DecodeError as exc:
+                    self.decode_error(keys.autonomy_enable(self.robot), exc)
+                    q.reply_err(f"bad AutonomyEnable: {exc}".encode())
+                    q.drop()
+                    continue
+            q.reply(keys.autonomy_enable(self.robot), self.state_message().encode())
+            q.drop()
+
+    def freshness(self) -> tuple[bool, str]:
+        stale = [f"{s} frames" for s, i in self.frames.items() if i.fresh() is None]
+        stale += [f"{s} contact" for s, i in self.contacts.items() if i.fresh() is None]
+        if self.robot_in.fresh() is None:
+            stale.append("robot state")
+        return (not stale), ", ".join(stale)
+
+    def state_message(self) -> AutonomyState:
+        lg = self.logic
+        return AutonomyState(header=self.out_state.header(), enabled=lg.enabled, state=lg.state,
+                             slip_count=lg.slip_count, zeta=lg.zeta, grasp_id=lg.grasp_id,
+                             p_bar={s: min(1.0, st.p_bar) for s, st in lg.s.items()}, message=lg.message[:200])
+
+    def step(self) -> None:
+        self.handle_enable()
+        # Decode everything that arrived first: fresh() below only looks at what is decoded.
+        new_frames = {s: inp.take() for s, inp in self.frames.items()}
+        robot = self.robot_in.fresh()
+        for s, inp in self.contacts.items():
+            for rec in inp.take():
+                self.logic.on_contact(s, rec.msg.p, rec.msg.eta)
+        fresh, why = self.freshness()
+        self.logic.on_inputs(fresh=fresh, allowed=bool(robot and robot.msg.autonomy_allowed),
+                             grasp_id=robot.msg.grasp_id if robot else self.logic.grasp_id, why_stale=why)
+        if robot is not None:
+            self.logic.on_gripper(robot.msg.gripper_width_m, robot.msg.gripper_speed_mps)
+        if self.logic.state == "tightening" and self._tighten_wall is not None and \
+                self.clock.age_s(self._tighten_wall) * 1000 > self.cfg.tighten_timeout_ms:
+            self.logic.tightening_timeout()
+        if self.logic.state != "tightening":
+            self._tighten_wall = None
+        for s, recs in new_frames.items():
+            for rec in recs:
+                if not fresh:
+                    continue  # never act on stale data
+                try:
+                    img = frame_to_array(rec.msg)
+                except DecodeError as exc:
+                    self.decode_error(rec.key, exc)
+                    continue
+                try:
+                    slip = self.logic.on_frame(s, img, rec.msg.header.stamp_ns,
+                                               robot.msg.gripper_width_m if robot else None)
+                except ValueError as exc:  # e.g. the frame size changed mid-grasp
+                    self.log.error("sensor %s: %s; deactivating", s, exc)
+                    self.logic._deactivate("idle", f"sensor {s}: {exc}")
+                    continue
+                if slip is not None:
+                    self.on_slip(slip)
+        self.publish_state()
+
+    def on_slip(self, slip) -> None:
+        self.slips_total += 1
+        self._tighten_wall = time.monotonic()
+        self.out_tighten.put(GraspTighten(header=self.out_tighten.header(), delta_m=self.cfg.delta_s_m,
+                                          grasp_id=self.logic.grasp_id, slip_count=slip.slip_count))
+        self.out_slip.put(SlipEvent(header=self.out_slip.header(slip.stamp_ns), sensor_id=slip.sensor_id,
+                                    p_bar=min(1.0, slip.p_bar), zeta=min(1.0, slip.zeta), slip_count=slip.slip_count,
+                                    grasp_id=self.logic.grasp_id))
+        self.log.info("slip %d on %s: p_bar=%.4f > zeta=%.3f -> tighten %.1f mm", slip.slip_count, slip.sensor_id,
+                      slip.p_bar, slip.zeta, self.cfg.delta_s_m * 1000)
+
+    def publish_state(self) -> None:
+        key = (self.logic.enabled, self.logic.state, self.logic.slip_count, self.logic.grasp_id)
+        if key != self._last_state_key or self.clock.age_s(self._last_state_wall) >= 1.0 / self.cfg.state_rate_hz:
+            self._last_state_key = key
+            self._last_state_wall = time.monotonic()
+            self.out_state.put(self.state_message())
+        self.flags = [f"stale:{self.logic.message}"] if self.logic.state == "stale" else []
+
+    def loop(self) -> None:
+        while not self.wait(0.02):
+            self.step()
+
+    def health_extra(self):
+        return {"slips_total": self.slips_total}, {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_service("t2h autonomy", "Slip-prevention partial autonomy (Algorithm 3 of the paper).",
+                       AutonomySettings, AutonomyService, "autonomy", argv)

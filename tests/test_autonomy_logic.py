@@ -1,0 +1,168 @@
+"""Algorithm 3 on synthetic tactile sequences (pure logic, no Zenoh)."""
+from __future__ import annotations
+
+import pytest
+
+from schemas.messages import Header, SimContact
+from services.autonomy.logic import AutonomyParams, SlipPrevention
+from services.haptics.detector import Calibration
+from services.sensor.drivers.sim import SimGel
+
+SENSORS = ["left", "right"]
+H0 = Header(seq=0, stamp_ns=0, source="t")
+
+
+class Fingers:
+    """Two simulated gels and their haptics calibration (eta per sensor)."""
+
+    def __init__(self, seed=0):
+        self.gels = {s: SimGel(120, 90, seed=seed + i) for i, s in enumerate(SENSORS)}
+        self.eta = {}
+        for s, g in self.gels.items():
+            cal = Calibration()
+            while not cal.add(g.render(None)):
+                pass
+            self.eta[s] = cal.detector.eta
+        self.contact = {s: None for s in SENSORS}
+
+    def press(self, sensor, depth_m, shift_x=0.0):
+        self.contact[sensor] = SimContact(header=H0, sensor_id=sensor, depth_m=depth_m, radius_m=0.006,
+                                          shift_m=(shift_x, 0.0)) if depth_m > 0 else None
+
+    def frame(self, sensor):
+        return self.gels[sensor].render(self.contact[sensor])
+
+
+def feed(pa: SlipPrevention, f: Fingers, frames=1, touch=None, allowed=True, fresh=True, grasp_id=1,
+         width=0.02, speed=0.0):
+    slips = []
+    for k in range(frames):
+        pa.on_inputs(fresh=fresh, allowed=allowed, grasp_id=grasp_id, why_stale="test")
+        for s in SENSORS:
+            p = (touch or {}).get(s, 0.2 if f.contact[s] is not None else 0.0)
+            pa.on_contact(s, p, f.eta[s])
+        pa.on_gripper(width, speed)
+        for s in SENSORS:
+            slip = pa.on_frame(s, f.frame(s), k, width)
+            if slip:
+                slips.append(slip)
+    return slips
+
+
+@pytest.fixture
+def fingers():
+    return Fingers()
+
+
+def test_activation_only_on_two_sided_touch(fingers):
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008)
+    feed(pa, fingers, 20)
+    assert pa.state == "idle"  # one sensor touching is not a grasp
+    feed(pa, fingers, 5, touch={"left": 0.2, "right": 0.005})  # right under eps_t = 0.01
+    assert pa.state == "idle"
+    fingers.press("right", 0.0008)
+    feed(pa, fingers, 1)
+    assert pa.state == "referencing"
+    feed(pa, fingers, 10)
+    assert pa.state == "monitoring" and pa.slip_count == 0 and pa.zeta == pytest.approx(0.01)
+
+
+def test_steady_grasp_gives_no_slip(fingers):
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    slips = feed(pa, fingers, 120)
+    assert pa.state == "monitoring" and slips == []
+    assert max(st.p_bar for st in pa.s.values()) < 0.01
+
+
+def test_slip_requests_tightening_and_doubles_threshold(fingers):
+    pa = SlipPrevention(SENSORS, AutonomyParams(delta_s_m=0.001))
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12)
+    assert pa.state == "monitoring"
+    zetas = []
+    for n in range(1, 4):
+        fingers.press("left", 0.0008, shift_x=0.001 * n)  # the object moves in the fingers
+        slips = feed(pa, fingers, 2)
+        assert len(slips) == 1, f"slip {n}"
+        s = slips[0]
+        assert s.slip_count == n and s.sensor_id == "left" and s.p_bar > s.zeta
+        zetas.append(s.zeta)
+        assert pa.state == "tightening"
+        # no new references while the gripper moves; they start once it moved and stopped
+        feed(pa, fingers, 3, width=0.02 - 0.001 * n + 0.0005, speed=-0.005)
+        assert pa.state == "tightening"
+        feed(pa, fingers, 1, width=0.02 - 0.001 * n, speed=0.0)
+        assert pa.state in ("referencing", "monitoring")
+        feed(pa, fingers, 11, width=0.02 - 0.001 * n)
+        assert pa.state == "monitoring"
+        assert pa.zeta == pytest.approx(2 ** n * 0.01)
+    assert zetas == pytest.approx([0.01, 0.02, 0.04])
+
+
+def test_small_change_below_doubled_threshold_is_not_a_slip(fingers):
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12)
+    pa.slip_count = 4  # zeta = 0.16: a small shift no longer counts
+    fingers.press("left", 0.0008, shift_x=0.00005)
+    assert feed(pa, fingers, 10) == []
+
+
+def test_deactivates_on_open_and_restarts_at_zero(fingers):
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12)
+    fingers.press("left", 0.0008, shift_x=0.0005)
+    assert len(feed(pa, fingers, 2)) == 1 and pa.slip_count == 1
+    feed(pa, fingers, 1, allowed=False)  # the operator pressed the side trigger
+    assert pa.state == "idle" and pa.slip_count == 0
+    assert feed(pa, fingers, 20, allowed=False) == [] and pa.state == "idle"
+    feed(pa, fingers, 1, allowed=True, grasp_id=2)  # next grasp
+    assert pa.state == "referencing" and pa.slip_count == 0 and pa.zeta == pytest.approx(0.01)
+
+
+def test_no_action_on_stale_data(fingers):
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12)
+    fingers.press("left", 0.0008, shift_x=0.001)  # a big change, but the data is stale
+    assert feed(pa, fingers, 10, fresh=False) == []
+    assert pa.state == "stale" and "stale" in pa.message
+    feed(pa, fingers, 1, fresh=True)
+    assert pa.state in ("idle", "referencing")  # starts over: new references, no action on old ones
+
+
+def test_disable_and_enable(fingers):
+    pa = SlipPrevention(SENSORS, enabled=False)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 15)
+    assert pa.state == "disabled"
+    pa.set_enabled(True)
+    feed(pa, fingers, 12)
+    assert pa.state == "monitoring"
+    pa.set_enabled(False)
+    assert pa.state == "disabled" and feed(pa, fingers, 5) == []
+
+
+def test_contact_lost_deactivates(fingers):
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12)
+    fingers.press("left", 0), fingers.press("right", 0)
+    feed(pa, fingers, 1, touch={"left": 0.0, "right": 0.0})
+    assert pa.state == "idle"
+
+
+def test_max_slips_cap(fingers):
+    pa = SlipPrevention(SENSORS, AutonomyParams(max_slips=2))
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12)
+    count = 0
+    for n in range(1, 6):
+        fingers.press("left", 0.0008, shift_x=0.002 * n)
+        count += len(feed(pa, fingers, 2))
+        pa.tightening_timeout()
+        feed(pa, fingers, 11)
+    assert count == 2 and pa.state == "idle"
