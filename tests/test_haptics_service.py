@@ -189,6 +189,7 @@ def test_stale_sensor_counts_zero_then_all_stale_gives_zero(haptics, sources, zs
     for s in sources.values():
         s.press(0.0008)
     wait_until(lambda: fb.last().amplitude > 0.5, what="pressed")
+    time.sleep(0.5)  # let the imprint settle (the press ramps over a few frames)
     both_p = fb.last().p
     sources["right"].running.clear()
     wait_until(lambda: fb.last().stale_sensors == ["right"], what="right flagged stale")
@@ -255,3 +256,31 @@ def test_processes_publish_and_stop_cleanly_on_sigterm(router, zsession, tmp_pat
     assert rc_h == 0, haptics.output()
     assert rc_s == 0, sensor.output()
     assert "stopped" in haptics.output()
+
+
+def test_slip_event_plays_a_distinct_pattern_when_enabled(make_settings, sources, zsession):
+    from schemas.messages import SlipEvent
+
+    svc = HapticsService(make_settings(HapticsSettings, "haptics.slip_pattern=true", "haptics.slip_pattern_ms=300",
+                                       "haptics.slip_pulse_ms=60")).start()
+    fb = Collector(zsession, keys.haptic_feedback(ROBOT), HapticFeedback)
+    pub = zsession.declare_publisher(keys.slip_event(ROBOT))
+    try:
+        wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors, what="fresh frames")
+        assert calibrate_by_query(zsession).state == "calibrated"
+        for s in sources.values():
+            s.press(0.0004)
+        wait_until(lambda: 0.3 < fb.last().amplitude < 0.95, what="steady grasp feedback")
+        t = time.monotonic()
+        pub.put(SlipEvent(header=Header(seq=0, stamp_ns=time.time_ns(), source="test"), sensor_id="left",
+                          p_bar=0.05, zeta=0.01, slip_count=1).encode())
+        wait_until(lambda: any(m.pattern == "slip" for m in fb.since(t)), what="slip pattern")
+        time.sleep(0.6)
+        after = fb.since(t)
+        slip = [m.amplitude for m in after if m.pattern == "slip"]
+        assert 1.0 in slip and 0.0 in slip  # pulses, not the steady amplitude
+        assert after[-1].pattern == "continuous" and 0.3 < after[-1].amplitude < 0.95
+    finally:
+        pub.undeclare()
+        fb.close()
+        svc.stop()

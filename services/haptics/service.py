@@ -19,7 +19,7 @@ import numpy as np
 from schemas import keys
 from schemas.codec import DecodeError, decode
 from schemas.messages import (CalibrationRequest, CalibrationStatus, HapticFeedback, SensorCalibration,
-                              SensorContact, TactileFrame)
+                              SensorContact, SlipEvent, TactileFrame)
 from services.runtime.cli import run_service
 from services.runtime.images import frame_to_array
 from services.runtime.service import Input, Service
@@ -70,6 +70,8 @@ class HapticsService(Service):
         self._last_feedback_wall = 0.0
         self._last_status_wall = 0.0
         self.feedback_count = 0
+        self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
+        self._slip_wall: float | None = None
 
     # ---- calibration --------------------------------------------------------------------------
     def start_calibration(self, sensors: list[str], reason: str) -> None:
@@ -245,15 +247,26 @@ class HapticsService(Service):
             f = authors_amplitude(ps) if self.cfg.compat == "authors-code" else feedback_amplitude(p, self.cfg.alpha)
         if state != "active":
             p = 0.0
+        pattern = "continuous"
+        if state == "active" and self._slip_wall is not None:
+            age_ms = self.clock.age_s(self._slip_wall) * 1000.0
+            if age_ms < self.cfg.slip_pattern_ms:
+                # A distinct pattern: full-amplitude pulses, on/off every slip_pulse_ms.
+                pattern = "slip"
+                f = 1.0 if int(age_ms // self.cfg.slip_pulse_ms) % 2 == 0 else 0.0
+            else:
+                self._slip_wall = None
         return HapticFeedback(header=self.out_feedback.header(), amplitude=min(1.0, max(0.0, f)),
                               frequency=self.cfg.frequency if f > 0 else 0.0, hand=self.cfg.hand, p=min(1.0, p),
-                              state=state, frame_stamps_ns=used, stale_sensors=stale)
+                              state=state, pattern=pattern, frame_stamps_ns=used, stale_sensors=stale)
 
     def loop(self) -> None:
         idle = 1.0 / self.cfg.idle_rate_hz
         next_status = 0.0
         while not self.wait(idle):
             self.handle_requests()
+            if self.slips is not None and self.slips.take():
+                self._slip_wall = time.monotonic()
             new = self.process_frames()
             self.calibration_step()
             if new or self.clock.age_s(self._last_feedback_wall) >= idle:
