@@ -284,3 +284,24 @@ def test_slip_event_plays_a_distinct_pattern_when_enabled(make_settings, sources
         pub.undeclare()
         fb.close()
         svc.stop()
+
+
+def test_calibrate_command_reports_progress_and_result(haptics, sources, router, tmp_path):
+    import subprocess
+    import sys
+    from .util import ROOT
+    out = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--set", f'zenoh.connect=["{router}"]',
+                          "--timeout", "30"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "calibration 1: calibrated" in out.stdout and "left eta=" in out.stdout and "right eta=" in out.stdout
+    progress = [line for line in out.stderr.splitlines() if "% calibrating" in line]
+    assert progress, out.stderr  # progress lines while it ran (stderr is not a tty here: one per status)
+
+
+def test_calibrate_command_without_haptics_says_so(router):
+    import subprocess
+    import sys
+    from .util import ROOT
+    out = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--set", f'zenoh.connect=["{router}"]',
+                          "--timeout", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1 and "no haptics service answered" in out.stderr
