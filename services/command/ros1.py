@@ -100,10 +100,21 @@ def _guarded(method):
             return method(self)
         except Ros1Error:
             raise
-        except (struct.error, OverflowError, TypeError, ValueError) as exc:
+        except (struct.error, OverflowError, TypeError, ValueError, AttributeError) as exc:
             raise Ros1Error(f"{self.ROS_TYPE}: cannot serialise {self!r}: {exc}") from None
     serialize.__doc__ = method.__doc__
     return serialize
+
+
+def _components(value, n: int, what: str, name: str) -> tuple:
+    """A vector field with exactly ``n`` components (a short one must not borrow from the next field)."""
+    try:
+        out = tuple(value)
+    except TypeError:
+        raise Ros1Error(f"{what}: {name} must be a sequence of {n} numbers, not {type(value).__name__}") from None
+    if len(out) != n:
+        raise Ros1Error(f"{what}: {name} needs {n} components, got {len(out)}")
+    return out
 
 
 def _pack_string(value: str, what: str) -> bytes:
@@ -155,7 +166,8 @@ class Twist:
 
     @_guarded
     def serialize(self) -> bytes:
-        return _pack(_TWIST, self.ROS_TYPE, *self.linear, *self.angular)
+        return _pack(_TWIST, self.ROS_TYPE, *_components(self.linear, 3, self.ROS_TYPE, "linear"),
+                     *_components(self.angular, 3, self.ROS_TYPE, "angular"))
 
     @classmethod
     def deserialize(cls, data: bytes) -> "Twist":
@@ -176,7 +188,9 @@ class PoseStamped:
 
     @_guarded
     def serialize(self) -> bytes:
-        return self.header._serialize(self.ROS_TYPE) + _pack(_POSE, self.ROS_TYPE, *self.position, *self.orientation)
+        return self.header._serialize(self.ROS_TYPE) + _pack(
+            _POSE, self.ROS_TYPE, *_components(self.position, 3, self.ROS_TYPE, "position"),
+            *_components(self.orientation, 4, self.ROS_TYPE, "orientation"))
 
     @classmethod
     def deserialize(cls, data: bytes) -> "PoseStamped":
