@@ -1,0 +1,201 @@
+"""``t2h up --sim``: every T2H service as its own process on this machine, ready for a real Quest.
+
+Starts a Zenoh router, the sensor service (sim driver, two DIGIT-like gels), haptics (calibrates
+itself on start, with nothing touching the gels), autonomy, the commander (kinematic robot), the
+simulated world (the gripper starts open around an object, the plum by default, so closing the
+gripper is felt within a second or two) and the Quest bridge listening for the headset app
+(ROS-TCP-Endpoint, port 10000). It prints the address to type into the Quest2ROS app, then shows a
+one-line status (feedback, gripper width, autonomy) until SIGINT/SIGTERM, and stops every child it
+started, by PID.
+
+Without ``--sim`` it starts the same set with the drivers of ``--config`` (a real DIGIT, franky):
+the same processes, your hardware.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+from schemas import keys
+from schemas.codec import DecodeError, decode
+from schemas.messages import AutonomyState, HapticFeedback, RobotState
+from services.runtime.config import ZenohConfig
+from services.runtime.launcher import ProcessGroup
+from services.runtime.service import open_session
+
+
+def local_addresses() -> list[str]:
+    """This machine's IPv4 addresses a headset on the LAN could reach (best effort, no traffic sent)."""
+    found: list[str] = []
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect(("10.255.255.255", 1))  # no packet is sent for a UDP connect
+            found.append(s.getsockname()[0])
+    except OSError:
+        pass
+    try:
+        for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
+            if info[4][0] not in found:
+                found.append(info[4][0])
+    except OSError:
+        pass
+    return [a for a in found if not a.startswith("127.")] or ["127.0.0.1"]
+
+
+def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]:
+    """(name, t2h argv) per child, in start order."""
+    common = ["--set", f"robot={args.robot}"] + (["--config", args.config] if args.config else [])
+    extra = {name: [] for name in ("sensor", "haptics", "autonomy", "commander", "world", "quest_bridge")}
+    for item in args.overrides:
+        extra.setdefault("all", []).extend(["--set", item])
+    children: list[tuple[str, list[str]]] = [
+        ("router", ["router", "--set", f'zenoh.listen=["{endpoint}"]', "--set", "zenoh.connect=[]"]),
+    ]
+    if args.sim:
+        extra["sensor"] += ["--set", "sensor.driver=sim"]
+        extra["commander"] += ["--set", "commander.backend=kinematic"]
+    extra["haptics"] += ["--set", "haptics.calibrate_on_start=true"]
+    extra["quest_bridge"] += ["--set", f"quest_bridge.port={args.quest_port}",
+                              "--set", f'quest_bridge.host="{args.quest_host}"']
+    world = args.sim and importlib.util.find_spec("services.sim.world") is not None
+    if world:
+        from services.sim import objects
+        from services.sim.scene import make_scene
+
+        spec = objects.get(args.object)
+        start = make_scene("grasp").gripper_start(spec)
+        extra["world"] += ["--set", f'world.object="{args.object}"', "--set", 'world.scene="grasp"']
+        extra["commander"] += [
+            "--set", f"commander.kinematic.start_position_m={json.dumps(list(start.position_m))}",
+            "--set", f"commander.kinematic.start_orientation_xyzw={json.dumps(list(start.orientation_xyzw))}",
+            "--set", f"commander.kinematic.gripper_start_width_m={start.width_m:.4f}",
+        ]
+    order = ["sensor", "haptics"] + ([] if args.no_autonomy else ["autonomy"]) + ["commander"]
+    order += (["world"] if world else []) + ["quest_bridge"]
+    for name in order:
+        cmd = name.replace("_", "-")
+        children.append((name, [cmd, *common, *extra[name], *extra.get("all", [])]))
+    return children
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="t2h up", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sim", action="store_true", help="simulated sensors, kinematic robot, simulated object")
+    p.add_argument("--config", help="TOML configuration file passed to every service")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override passed to every service (each ignores other services' sections)")
+    p.add_argument("--robot", default="panda", help="robot id (key prefix t2h/<robot>/)")
+    p.add_argument("--object", default="plum", help="simulated object between the fingers (with --sim)")
+    p.add_argument("--router", default="tcp/127.0.0.1:7447",
+                   help="endpoint of the Zenoh router to start (use tcp/0.0.0.0:7447 to let other machines in)")
+    p.add_argument("--quest-host", default="0.0.0.0", help="address the Quest bridge listens on")
+    p.add_argument("--quest-port", type=int, default=10000, help="port the Quest bridge listens on")
+    p.add_argument("--no-autonomy", action="store_true", help="do not start the slip-prevention autonomy")
+    p.add_argument("--logs", default="out/up/logs", help="folder for the services' logs")
+    p.add_argument("--duration", type=float, default=0.0, help="stop by itself after this many seconds (0 = never)")
+    return p
+
+
+class Status:
+    def __init__(self, session, robot: str):
+        self.f = None
+        self.robot = None
+        self.autonomy = None
+        self._subs = [
+            session.declare_subscriber(keys.haptic_feedback(robot), lambda s: self._set("f", s, HapticFeedback)),
+            session.declare_subscriber(keys.robot_state(robot), lambda s: self._set("robot", s, RobotState)),
+            session.declare_subscriber(keys.autonomy_state(robot), lambda s: self._set("autonomy", s, AutonomyState)),
+        ]
+
+    def _set(self, name, sample, model):
+        try:
+            setattr(self, name, decode(sample.payload.to_bytes(), model))
+        except DecodeError:
+            pass
+
+    def line(self) -> str:
+        f = f"f={self.f.amplitude:4.2f} ({self.f.state})" if self.f else "f=- (no haptics yet)"
+        r = (f"gripper={self.robot.gripper_width_m * 1000:5.1f} mm mode={self.robot.mode}" if self.robot
+             else "robot=- (no commander yet)")
+        a = f"autonomy={self.autonomy.state} slips={self.autonomy.slip_count}" if self.autonomy else "autonomy=-"
+        return f"{f}  {r}  {a}"
+
+    def close(self):
+        for s in self._subs:
+            s.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.object and args.sim:
+        from services.sim import objects
+        if args.object not in objects.NAMES:
+            print(f"t2h up: unknown object {args.object!r}; one of {', '.join(objects.NAMES)}", file=sys.stderr)
+            return 2
+    host_port = args.router.split("/", 1)[-1]
+    client_endpoint = args.router.replace("0.0.0.0", "127.0.0.1")
+    try:
+        with socket.socket() as s:  # clear error instead of a router that dies on a busy port
+            s.bind((host_port.rsplit(":", 1)[0], int(host_port.rsplit(":", 1)[1])))
+    except (OSError, ValueError) as exc:
+        print(f"t2h up: cannot listen on {args.router}: {exc} (another router running? use --router)", file=sys.stderr)
+        return 2
+    group = ProcessGroup(Path(args.logs), {"T2H_ZENOH__CONNECT": json.dumps([client_endpoint])})
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = status = None
+    code = 0
+    try:
+        for name, cmd in plan(args, args.router):
+            group.start(name, cmd)
+            if name == "router":
+                time.sleep(0.5)
+                session = open_session(ZenohConfig(mode="client", connect=[client_endpoint]))
+                status = Status(session, args.robot)
+        addrs = ", ".join(f"{a}:{args.quest_port}" for a in local_addresses())
+        print(f"T2H is up ({'simulated' if args.sim else 'configured'} hardware, {len(group.children)} processes, "
+              f"logs in {args.logs}).\n"
+              f"  Quest2ROS app: set the ROS IP / port to one of {addrs}  (same Wi-Fi as this machine)\n"
+              f"  Hold A and move the controller to drive the arm; back trigger closes the gripper, side trigger\n"
+              f"  opens it; B recalibrates the sensors (nothing touching them). Ctrl-C stops everything.",
+              flush=True)
+        t0 = time.monotonic()
+        tty = sys.stderr.isatty()
+        last_print = 0.0
+        while not stop.wait(0.2):
+            dead = group.dead()
+            if dead:
+                c = dead[0]
+                print(f"\nt2h up: {c.name} exited (code {c.proc.returncode}); stopping. Its log ends with:\n{c.tail()}",
+                      file=sys.stderr)
+                code = 1
+                break
+            now = time.monotonic() - t0
+            if tty:
+                print("\r" + status.line().ljust(100), end="", file=sys.stderr, flush=True)
+            elif now - last_print >= 5.0:
+                last_print = now
+                print(status.line(), file=sys.stderr, flush=True)
+            if args.duration and now >= args.duration:
+                break
+    finally:
+        if status is not None:
+            status.close()
+        if session is not None:
+            session.close()
+        codes = group.stop()
+        print(f"\nstopped: {', '.join(f'{n}={c}' for n, c in codes.items())}", file=sys.stderr)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""``t2h up --sim``: every service as its own process, a Quest port to connect to, clean stop on SIGINT."""
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from schemas import keys
+from schemas.codec import decode
+from schemas.messages import HapticFeedback, Health, RobotState
+from services.runtime.config import ZenohConfig
+from services.runtime.service import open_session
+
+from .util import ROOT, free_port, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is fine; a listener is not
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
+    zport, qport = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    log = open(tmp_path / "up.out", "w+")
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--sim", "--router", endpoint,
+                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--logs", str(tmp_path / "logs")],
+                         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
+    session = None
+    try:
+        wait_until(lambda: "T2H is up" in (tmp_path / "up.out").read_text() or p.poll() is not None, timeout=30,
+                   what="the ready message")
+        assert p.poll() is None, (tmp_path / "up.out").read_text()
+        assert f":{qport}" in (tmp_path / "up.out").read_text()  # where to point the app
+        session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
+        services: set[str] = set()
+        feedback: list[HapticFeedback] = []
+        robot: list[RobotState] = []
+        subs = [
+            session.declare_subscriber(keys.health_all("panda"),
+                                       lambda s: services.add(decode(s.payload.to_bytes(), Health).service)),
+            session.declare_subscriber(keys.haptic_feedback("panda"),
+                                       lambda s: feedback.append(decode(s.payload.to_bytes(), HapticFeedback))),
+            session.declare_subscriber(keys.robot_state("panda"),
+                                       lambda s: robot.append(decode(s.payload.to_bytes(), RobotState))),
+        ]
+        expected = {"sensor", "haptics", "autonomy", "commander", "quest_bridge"}
+        wait_until(lambda: expected <= services, timeout=40, what=f"health from {expected} (got {services})")
+        # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
+        wait_until(lambda: feedback and feedback[-1].state == "active", timeout=30, what="calibrated feedback")
+        assert feedback[-1].amplitude == 0.0
+        wait_until(lambda: robot and robot[-1].backend == "kinematic", what="kinematic robot state")
+        with socket.create_connection(("127.0.0.1", qport), timeout=5):
+            pass  # the headset's port accepts connections
+        for s in subs:
+            s.undeclare()
+        p.send_signal(signal.SIGINT)
+        assert p.wait(30) == 0
+        out = (tmp_path / "up.out").read_text()
+        stopped = [line for line in out.splitlines() if line.startswith("stopped:")]
+        assert stopped and all(part.endswith("=0") for part in stopped[0][len("stopped: "):].split(", ")), out
+        wait_until(lambda: port_free(qport) and port_free(zport), what="ports released")
+    finally:
+        if session is not None:
+            session.close()
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        log.close()
