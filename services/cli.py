@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("services.haptics.calibrate_cli", "ask the haptics service to calibrate and wait for it"),
     "demo": ("services.demo", "run the whole simulated loop, print a summary and plot feedback"),
     "bench": ("bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),
+    "health": ("services.runtime.health_cli", "which services are alive, and their health messages"),
     "keys": ("schemas.keys_cli", "print the key-expression table"),
     "record": ("services.sensor.record", "record tactile frames from Zenoh into a folder for the replay driver"),
 }

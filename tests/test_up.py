@@ -82,3 +82,20 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
                 p.kill()
                 p.wait(5)
         log.close()
+
+
+def test_health_command_sees_live_services(router, make_settings):
+    from services.haptics.config import HapticsSettings
+    from services.haptics.service import HapticsService
+    svc = HapticsService(make_settings(HapticsSettings)).start()
+    try:
+        base = [sys.executable, "-m", "services.cli", "health", "--set", f'zenoh.connect=["{router}"]']
+        ok = subprocess.run(base + ["haptics", "--watch", "1.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert ok.returncode == 0, ok.stderr
+        assert "alive: haptics (haptics)" in ok.stdout and "haptics/haptics degraded" in ok.stdout and "left:no_frames" in ok.stdout
+        missing = subprocess.run(base + ["haptics", "commander"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert missing.returncode == 1 and "not alive: commander" in missing.stderr
+    finally:
+        svc.stop()
+    gone = subprocess.run(base + ["haptics"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert gone.returncode == 1  # its token went away with the service
