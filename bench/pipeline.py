@@ -36,7 +36,7 @@ def run(seconds: float = 10.0, log_dir: str = "out/bench/logs") -> dict:
     session = None
     subs = []
     try:
-        group.start("router", ["router", "--set", f'zenoh.listen=["{endpoint}"]'])
+        group.start("router", ["router", "--set", f'router.listen=["{endpoint}"]'])
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
 
         def on_frame(s):

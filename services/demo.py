@@ -152,7 +152,7 @@ def run_tactile_demo(out: Path, seed: int = 0, quick: bool = False) -> dict:
     rec = None
     cal_span = None
     try:
-        group.start("router", ["router", "--set", f'zenoh.listen=["{endpoint}"]'])
+        group.start("router", ["router", "--set", f'router.listen=["{endpoint}"]'])
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         rec = Recorder(session)
         group.start("sensor", ["sensor", "--set", f"sensor.sim_seed={seed}"])

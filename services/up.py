@@ -56,7 +56,7 @@ def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]
     for item in args.overrides:
         extra.setdefault("all", []).extend(["--set", item])
     children: list[tuple[str, list[str]]] = [
-        ("router", ["router", "--set", f'zenoh.listen=["{endpoint}"]', "--set", "zenoh.connect=[]"]),
+        ("router", ["router", "--set", f'router.listen=["{endpoint}"]']),
     ]
     if args.sim:
         extra["sensor"] += ["--set", "sensor.driver=sim"]

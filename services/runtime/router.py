@@ -2,7 +2,7 @@
 
 Zenoh >= 1.9 routers do not relay between two *peers*, so the default deployment is one router
 per site and every service a client of it (see docs/deployment.md). For a WAN, run one router on
-each side and connect them (``--set zenoh.connect='["tcp/<other-site>:7447"]'``).
+each side and connect them (``--set router.connect='["tcp/<other-site>:7447"]'``).
 """
 from __future__ import annotations
 
@@ -19,14 +19,26 @@ from .service import open_session
 log = logging.getLogger("t2h.router")
 
 
-class RouterZenoh(ZenohConfig):
-    mode: str = Field("router", description="always router")
-    connect: list[str] = Field(default_factory=list, description="other routers to connect to (WAN)")
+class RouterConfig(Frozen):
+    """The router's own endpoints. The shared ``[zenoh]`` table says how *services* reach the router
+    (client mode, ``connect = ["tcp/router:7447"]``), so the router has its own section and ignores
+    the shared mode and connect (a router told to connect to itself would loop)."""
+
     listen: list[str] = Field(default_factory=lambda: ["tcp/0.0.0.0:7447"], description="endpoints to listen on")
+    connect: list[str] = Field(default_factory=list, description="other routers to connect to (WAN: the other site)")
+    config_file: str | None = Field(None, description="a zenoh JSON5 config file applied first (TLS, auth, ACL)")
+    multicast: bool = Field(False, description="multicast scouting; off unless asked for")
+    options: dict[str, str] = Field(default_factory=dict, description="raw zenoh settings, path -> JSON5 value")
 
 
 class RouterSettings(ServiceSettings):
-    zenoh: RouterZenoh = Field(default_factory=RouterZenoh)
+    router: RouterConfig = Field(default_factory=RouterConfig)
+
+
+def router_zenoh(settings: RouterSettings) -> ZenohConfig:
+    r = settings.router
+    return ZenohConfig(mode="router", listen=list(r.listen), connect=list(r.connect),
+                       config_file=r.config_file, multicast=r.multicast, options=dict(r.options))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,8 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    session = open_session(settings.zenoh)
-    log.info("router %s listening on %s", session.zid(), ", ".join(settings.zenoh.listen))
+    if settings.zenoh.listen:
+        parser.exit(2, "t2h router: the router's endpoints are router.listen / router.connect "
+                       "(zenoh.* says how services reach the router); got zenoh.listen\n")
+    zc = router_zenoh(settings)
+    session = open_session(zc)
+    log.info("router %s listening on %s%s", session.zid(), ", ".join(zc.listen),
+             f", connected to {', '.join(zc.connect)}" if zc.connect else "")
     try:
         stop.wait()
     finally:
