@@ -1,0 +1,77 @@
+"""The one interface every robot backend implements (kinematic model, franky, ...).
+
+The commander calls, from its control thread and once per control cycle: the commands
+(:meth:`Backend.command_twist` every cycle; :meth:`Backend.gripper_move` / :meth:`Backend.gripper_stop`
+only on a change), then :meth:`Backend.step` with the simulated time since the previous cycle,
+then :meth:`Backend.read`. No method may block for long: hardware calls that can (the Franka
+gripper's) run on the backend's own worker thread.
+
+Frames and units: positions in the robot base frame [m], orientation as a unit quaternion
+(x, y, z, w), twists of the end effector expressed in the base frame [m/s, rad/s], gripper width
+between the fingers [m].
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class BackendError(RuntimeError):
+    """A backend that cannot start (library missing, robot unreachable); the message says what to do."""
+
+
+@dataclass(frozen=True)
+class BackendState:
+    position_m: Vec3
+    orientation_xyzw: Quat
+    linear_mps: Vec3
+    angular_radps: Vec3
+    gripper_width_m: float
+    gripper_speed_mps: float
+    grasped: bool = False
+    error: str = ""  # non-empty while the arm cannot move (reflex, lost connection, ...)
+    gripper_error: str = ""  # the last gripper failure (the arm keeps working)
+
+
+class Backend(ABC):
+    name = "base"
+
+    def connect(self) -> None:
+        """Open the hardware (may raise :class:`BackendError`)."""
+
+    @abstractmethod
+    def command_twist(self, linear_mps: Vec3, angular_radps: Vec3) -> None:
+        """The end-effector twist to hold until the next call (called every control cycle)."""
+
+    @abstractmethod
+    def gripper_move(self, width_m: float, speed_mps: float) -> None:
+        """Move the fingers towards ``width_m`` at ``speed_mps`` (returns at once)."""
+
+    @abstractmethod
+    def gripper_stop(self) -> None:
+        """Stop the fingers where they are (returns at once)."""
+
+    def observe_object(self, grip_force_n: float | None) -> None:
+        """Grip force the simulated world reports on the held object (None: no fresh world state)."""
+
+    @abstractmethod
+    def step(self, dt_s: float) -> None:
+        """Advance by ``dt_s`` simulated seconds (the kinematic model integrates; hardware re-issues)."""
+
+    @abstractmethod
+    def read(self) -> BackendState:
+        """The latest measured state (never blocks on hardware)."""
+
+    def halt(self) -> None:
+        """Zero twist and gripper stop, immediately (E-stop, shutdown)."""
+        self.command_twist((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        self.gripper_stop()
+
+    def counters(self) -> dict[str, int]:
+        return {}
+
+    def close(self) -> None:
+        """Release the hardware; safe to call on a backend that never connected."""

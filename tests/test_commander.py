@@ -1,0 +1,541 @@
+"""``t2h commander`` with the kinematic backend over real Zenoh (an in-process router, real sessions).
+
+The operator is the test: it publishes ControllerState on the right hand's key at ~100 Hz from a
+thread, like the Quest bridge does; the robot is observed only through what the commander publishes
+(robot/state, robot/command). Most tests run the commander in-process (fast to start); the SIGTERM,
+garbage-input and E-stop CLI tests run it as a real ``t2h commander`` process.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+
+import pytest
+
+from schemas import keys
+from schemas.codec import decode
+from schemas.messages import (ControllerState, EStop, GraspTighten, Header, ObjectState, OperatorCommand,
+                              RobotState)
+from services.command.commander import CommanderService, CommanderSettings
+
+from .util import T2H, Proc, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+ROBOT = "panda"
+
+
+# ---- test-side helpers (also used by test_franky_sim and test_command_loop) ------------------------
+class Operator:
+    """Publishes one hand's ControllerState from a thread at ``rate_hz``; fields are set live."""
+
+    def __init__(self, session, hand: str = "right", rate_hz: float = 100.0, robot: str = ROBOT):
+        self.hand, self.rate_hz = hand, rate_hz
+        self.pub = session.declare_publisher(keys.controller_state(robot, hand), **keys.CONTROL.publisher_kwargs())
+        self.fields: dict = {}
+        self.seq = 0
+        self.sent = 0
+        self.last_sent = 0.0  # time.monotonic() of the last sample
+        self.running = threading.Event()
+        self.running.set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True, name=f"operator-{hand}")
+        self._t.start()
+
+    def set(self, **fields) -> None:
+        with self._lock:
+            self.fields.update(fields)
+
+    def release_all(self) -> None:
+        with self._lock:
+            self.fields = {}
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        while not self._stop.wait(period):
+            if not self.running.is_set():
+                continue
+            with self._lock:
+                f = dict(self.fields)
+            msg = ControllerState(header=Header(seq=self.seq, stamp_ns=time.time_ns(), source="test_operator"),
+                                  hand=self.hand, app="test", **f)
+            self.pub.put(msg.encode())
+            self.seq += 1
+            self.sent += 1
+            self.last_sent = time.monotonic()
+
+    def pause(self) -> float:
+        """Stop sending; returns the time of the last sample sent."""
+        self.running.clear()
+        time.sleep(2.0 / self.rate_hz)  # let a sample in flight finish
+        return self.last_sent
+
+    def resume(self) -> None:
+        self.running.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.pub.undeclare()
+
+
+class Watch:
+    """Collects every decoded sample of one key with its arrival time (callbacks only append)."""
+
+    def __init__(self, session, key: str, model):
+        self.model = model
+        self.items: list[tuple[float, object]] = []
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), self.model)))
+
+    def last(self):
+        return self.items[-1][1] if self.items else None
+
+    def since(self, t: float) -> list:
+        return [m for (ts, m) in list(self.items) if ts >= t]
+
+    def first_since(self, t: float, pred):
+        for ts, m in list(self.items):
+            if ts >= t and pred(m):
+                return ts, m
+        return None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def states(session, robot: str = ROBOT) -> Watch:
+    return Watch(session, keys.robot_state(robot), RobotState)
+
+
+def put(session, key: str, msg) -> None:
+    session.put(key, msg.encode())
+
+
+def header(seq: int = 0) -> Header:
+    return Header(seq=seq, stamp_ns=time.time_ns(), source="test")
+
+
+def settle(watch: Watch, secs: float = 0.3) -> RobotState:
+    """Wait ``secs`` and return the newest state (after the wait)."""
+    t = time.monotonic()
+    time.sleep(secs)
+    wait_until(lambda: watch.since(t), timeout=10, what="a fresh robot state")
+    return watch.last()
+
+
+def arm_deadman(op: Operator, watch: Watch, **twist) -> RobotState:
+    """Released first (the mapping's arming rule), then A held with the given twist -> teleop."""
+    op.set(button_a=False, linear_mps=(0.0, 0.0, 0.0), angular_radps=(0.0, 0.0, 0.0))
+    wait_until(lambda: (s := watch.last()) is not None and s.last_command_age_ms is not None
+               and s.last_command_age_ms < 100, timeout=15, what="commander sees the operator")
+    time.sleep(0.1)
+    op.set(button_a=True, **twist)
+    return wait_until(lambda: (s := watch.last()) is not None and s.mode == "teleop" and s, timeout=10,
+                      what="teleop mode")
+
+
+def speed_of(samples: list[RobotState], attr: str, index: int | None = None) -> float:
+    """Mean rate of change of a state field over the samples (by their header stamps)."""
+    a, b = samples[0], samples[-1]
+    va, vb = getattr(a, attr), getattr(b, attr)
+    if index is not None:
+        va, vb = va[index], vb[index]
+    dt = (b.header.stamp_ns - a.header.stamp_ns) / 1e9
+    return (vb - va) / dt
+
+
+# ---- fixtures ---------------------------------------------------------------------------------------
+@pytest.fixture
+def commander_factory(make_settings):
+    started: list[CommanderService] = []
+
+    def _make(*overrides: str) -> CommanderService:
+        svc = CommanderService(make_settings(CommanderSettings, *overrides)).start()
+        started.append(svc)
+        return svc
+
+    yield _make
+    for svc in started:
+        svc.stop()
+
+
+@pytest.fixture
+def commander(commander_factory):
+    return commander_factory()
+
+
+@pytest.fixture
+def op(zsession):
+    o = Operator(zsession)
+    yield o
+    o.close()
+
+
+@pytest.fixture
+def watch(zsession):
+    w = states(zsession)
+    yield w
+    w.close()
+
+
+# ---- the arm ---------------------------------------------------------------------------------------
+def test_deadman_twist_moves_and_release_stops(commander, op, watch):
+    s0 = arm_deadman(op, watch, linear_mps=(0.05, 0.0, -0.02), angular_radps=(0.0, 0.0, 0.3))
+    t = time.monotonic()
+    time.sleep(1.0)
+    moving = watch.since(t)
+    v = speed_of(moving, "position_m", 0)
+    vz = speed_of(moving, "position_m", 2)
+    assert 0.04 < v < 0.06, v  # 0.05 m/s commanded
+    assert -0.025 < vz < -0.015, vz
+    assert all(s.mode == "teleop" for s in moving)
+    assert abs(moving[-1].linear_mps[0] - 0.05) < 1e-6
+    assert abs(moving[-1].angular_radps[2] - 0.3) < 1e-6
+    assert moving[-1].orientation_xyzw != s0.orientation_xyzw  # the yaw rate turned it
+
+    op.set(button_a=False)  # release A, still sending the twist
+    wait_until(lambda: watch.last().mode == "idle", timeout=5, what="idle after release")
+    rest = settle(watch, 0.2)
+    assert rest.linear_mps == (0.0, 0.0, 0.0) and rest.angular_radps == (0.0, 0.0, 0.0)
+    later = settle(watch, 0.5)
+    assert later.position_m == rest.position_m  # it stays put while A is released
+    assert rest.position_m[0] > s0.position_m[0] + 0.03
+
+
+def test_watchdog_stops_arm_holds_gripper_and_rearms(commander, op, watch):
+    arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0), index_trigger=1.0)  # moving and closing
+    time.sleep(0.5)
+    assert watch.last().gripper_speed_mps < 0  # closing
+    t_last = op.pause()  # the operator stream goes silent with A and the trigger held
+    hit = wait_until(lambda: watch.first_since(t_last, lambda s: s.mode == "watchdog"), timeout=5,
+                     what="watchdog mode")
+    delay = hit[0] - t_last
+    assert 0.08 < delay < 1.0, delay  # 100 ms timeout (the upper bound is loose: a loaded machine)
+    st = hit[1]
+    assert st.linear_mps == (0.0, 0.0, 0.0)
+    assert st.last_command_age_ms >= 100
+    held = settle(watch, 0.4)
+    still = settle(watch, 0.4)
+    assert still.position_m == held.position_m  # the arm stays stopped
+    assert abs(still.gripper_width_m - held.gripper_width_m) < 1e-9  # the gripper holds its width
+    assert still.mode == "watchdog" and "watchdog" in still.message
+
+    # The stream comes back with A still held: nothing moves until A is released and pressed again.
+    op.resume()
+    wait_until(lambda: watch.last().mode == "idle", timeout=5, what="idle once fresh again")
+    back = settle(watch, 0.4)
+    assert back.position_m == still.position_m and back.gripper_width_m == still.gripper_width_m
+    op.set(button_a=False, index_trigger=0.0)
+    time.sleep(0.1)
+    op.set(button_a=True)
+    wait_until(lambda: watch.last().mode == "teleop" and watch.last().position_m[0] > back.position_m[0] + 0.005,
+               timeout=5, what="moving again after re-pressing A")
+
+
+def test_limits_reapplied_whatever_the_sender_did(commander_factory, op, zsession, watch):
+    # A permissive mapping (as a misconfigured or hostile sender would do) cannot get past the safety limits.
+    commander_factory("commander.mapping.v_lin_max_mps=1.5", "commander.mapping.v_ang_max_radps=2.5",
+                      "commander.safety.max_linear_mps=0.1", "commander.safety.max_angular_radps=1.0")
+    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    try:
+        arm_deadman(op, watch, linear_mps=(1.2, -1.4, 0.0), angular_radps=(2.4, 0.0, -2.0))
+        t = time.monotonic()
+        time.sleep(0.5)
+        moving = watch.since(t)
+        for s in moving:
+            assert all(abs(v) <= 0.1 + 1e-9 for v in s.linear_mps), s.linear_mps
+            assert all(abs(w) <= 1.0 + 1e-9 for w in s.angular_radps), s.angular_radps
+        assert moving[-1].linear_mps[:2] == pytest.approx((0.1, -0.1))
+        assert moving[-1].angular_radps == pytest.approx((1.0, 0.0, -1.0))
+        assert abs(speed_of(moving, "position_m", 0) - 0.1) < 0.01
+        applied = [c for c in cmds.since(t) if c.deadman]
+        assert applied and all(max(abs(v) for v in c.linear_mps) <= 0.1 + 1e-9 for c in applied)
+    finally:
+        cmds.close()
+
+
+def test_workspace_box(commander_factory, op, watch):
+    # Start 2 cm below the box's top and 2 cm inside its +y side; push up and out.
+    commander_factory("commander.kinematic.start_position_m=[0.5,0.28,0.48]",
+                      "commander.safety.workspace_min_m=[0.3,-0.3,0.1]", "commander.safety.workspace_max_m=[0.7,0.3,0.5]")
+    arm_deadman(op, watch, linear_mps=(0.05, 0.08, 0.08))
+    wait_until(lambda: watch.last().workspace_limited, timeout=5, what="workspace_limited")
+    time.sleep(0.8)
+    s = watch.last()
+    assert s.mode == "teleop" and s.workspace_limited
+    assert s.position_m[1] <= 0.3 + 1e-3 and s.position_m[2] <= 0.5 + 1e-3, s.position_m
+    assert s.position_m[1] > 0.295 and s.position_m[2] > 0.495  # it got to the wall...
+    assert s.position_m[0] > 0.53  # ...and keeps sliding along it in x
+    assert abs(s.linear_mps[1]) < 1e-6 and abs(s.linear_mps[2]) < 1e-6
+    # Inward motion is allowed at once.
+    op.set(linear_mps=(0.0, -0.05, -0.05))
+    wait_until(lambda: watch.last().position_m[2] < 0.48, timeout=5, what="moving back inside")
+    assert not watch.last().workspace_limited
+
+
+# ---- E-stop ----------------------------------------------------------------------------------------
+def test_estop_latches_until_reset(commander, op, watch, zsession):
+    arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0))
+    put(zsession, keys.estop(ROBOT), EStop(header=header(), engage=True, reason="test"))
+    wait_until(lambda: watch.last().estop and watch.last().mode == "estop", timeout=5, what="estop")
+    a = settle(watch, 0.2)
+    assert a.linear_mps == (0.0, 0.0, 0.0) and "E-stop" in a.message
+    # Operator input keeps coming (release, press again, triggers): the latch holds.
+    op.set(button_a=False)
+    time.sleep(0.1)
+    op.set(button_a=True, index_trigger=1.0)
+    b = settle(watch, 0.6)
+    assert b.mode == "estop" and b.estop and b.position_m == a.position_m and b.gripper_width_m == a.gripper_width_m
+    # A second engage is harmless; the reset is explicit.
+    put(zsession, keys.estop(ROBOT), EStop(header=header(), engage=True, reason="again"))
+    put(zsession, keys.estop(ROBOT), EStop(header=header(), engage=False, reason="test reset"))
+    wait_until(lambda: not watch.last().estop, timeout=5, what="estop reset")
+    # After a reset held controls do nothing until released and pressed again.
+    c = settle(watch, 0.4)
+    assert c.mode == "idle" and c.position_m == b.position_m and c.gripper_width_m == b.gripper_width_m
+    op.set(button_a=False, index_trigger=0.0)
+    time.sleep(0.1)
+    op.set(button_a=True)
+    wait_until(lambda: watch.last().position_m[0] > c.position_m[0] + 0.005, timeout=5, what="moving after reset")
+
+
+def _cli(router: str, *args: str) -> tuple[int, str]:
+    import subprocess
+    r = subprocess.run(T2H + ["commander", "estop", *args, "--set", f'zenoh.connect=["{router}"]'],
+                       capture_output=True, text=True, timeout=60)
+    return r.returncode, r.stdout + r.stderr
+
+
+def test_estop_cli(commander, op, watch, router):
+    arm_deadman(op, watch, linear_mps=(0.03, 0.0, 0.0))
+    rc, out = _cli(router)
+    assert rc == 0, out
+    assert "estop=True" in out and "mode=estop" in out
+    assert watch.last().estop
+    a = settle(watch, 0.3)
+    assert a.position_m == settle(watch, 0.3).position_m
+    rc, out = _cli(router, "--reset", "--reason", "operator checked the cell")
+    assert rc == 0, out
+    assert "estop=False" in out
+    wait_until(lambda: not watch.last().estop, timeout=5, what="estop reset")
+
+
+def test_estop_cli_without_commander_fails_clearly(router):
+    rc, out = _cli(router, "--timeout-s", "1")
+    assert rc == 1 and "no commander answered" in out
+
+
+# ---- the gripper -----------------------------------------------------------------------------------
+def test_index_closes_at_vg_release_stops_grip_opens(commander_factory, op, watch):
+    commander_factory("commander.kinematic.gripper_start_width_m=0.05")  # below the open width (0.07)
+    arm_deadman(op, watch)  # A held, no twist: the gripper does not need A
+    op.set(button_a=False)
+    w0 = watch.last().gripper_width_m
+    assert w0 == pytest.approx(0.05)
+    op.set(index_trigger=0.9)
+    wait_until(lambda: watch.last().gripper_speed_mps < -0.004, timeout=5, what="closing")
+    t = time.monotonic()
+    time.sleep(1.0)
+    closing = watch.since(t)
+    v = speed_of(closing, "gripper_width_m")
+    assert -0.0055 < v < -0.0045, v  # v_g = 0.005 m/s
+    assert all(s.position_m == closing[0].position_m for s in closing)  # the arm does not move
+    op.set(index_trigger=0.0)
+    wait_until(lambda: watch.last().gripper_speed_mps == 0.0, timeout=5, what="stopped")
+    stopped = settle(watch, 0.1)
+    assert 0.04 < stopped.gripper_width_m < 0.0485
+    assert settle(watch, 0.5).gripper_width_m == stopped.gripper_width_m  # stays at the current width
+    op.set(grip_trigger=1.0)
+    wait_until(lambda: watch.last().gripper_speed_mps > 0.005, timeout=5, what="opening")
+    t = time.monotonic()
+    time.sleep(0.3)
+    assert speed_of(watch.since(t), "gripper_width_m") == pytest.approx(0.01, abs=0.002)  # open speed
+    op.set(grip_trigger=0.0)
+    wait_until(lambda: watch.last().gripper_speed_mps == 0.0, timeout=5, what="stopped")
+    assert stopped.gripper_width_m < settle(watch, 0.1).gripper_width_m < 0.07
+
+
+def test_operator_open_wins_and_disables_tightening_until_next_grasp(commander_factory, op, watch, zsession):
+    commander_factory("commander.kinematic.gripper_start_width_m=0.05")
+    def world(force: float) -> None:
+        put(zsession, keys.sim_object(ROBOT), ObjectState(header=header(), object_id="cube", position_m=(0.4, 0, 0.1),
+                                                          held=force > 0, grip_force_n=force))
+
+    def tighten(grasp_id: int, delta: float = 0.002) -> None:
+        put(zsession, keys.grasp_tighten(ROBOT), GraspTighten(header=header(), delta_m=delta, grasp_id=grasp_id))
+
+    stop_world = threading.Event()
+    force = {"n": 0.0}
+
+    def world_loop():
+        while not stop_world.wait(0.02):
+            world(force["n"])
+
+    wt = threading.Thread(target=world_loop, daemon=True)
+    wt.start()
+    try:
+        arm_deadman(op, watch)
+        op.set(button_a=False, index_trigger=1.0)
+        time.sleep(0.5)
+        force["n"] = 5.0  # the fingers meet the object
+        wait_until(lambda: watch.last().grasped and watch.last().grasp_id == 1, timeout=5, what="grasp 1")
+        op.set(index_trigger=0.0)  # operator stops closing
+        wait_until(lambda: watch.last().gripper_speed_mps == 0.0, timeout=5, what="gripper stopped")
+        s = settle(watch, 0.2)
+        assert s.autonomy_allowed
+
+        # Tightening narrows the grasp and never moves the arm.
+        tighten(grasp_id=1, delta=0.002)
+        wait_until(lambda: watch.last().gripper_width_m < s.gripper_width_m - 0.0019, timeout=5, what="tightened")
+        t = settle(watch, 0.4)
+        assert t.gripper_width_m == pytest.approx(s.gripper_width_m - 0.002, abs=1e-4)
+        assert t.position_m == s.position_m and t.linear_mps == (0.0, 0.0, 0.0) and t.mode != "teleop"
+        tighten(grasp_id=7)  # not the current grasp: ignored
+        assert settle(watch, 0.3).gripper_width_m == t.gripper_width_m
+
+        # The operator opens: it wins, and the autonomy is disabled for this grasp.
+        op.set(grip_trigger=1.0)
+        wait_until(lambda: not watch.last().autonomy_allowed, timeout=5, what="autonomy disabled")
+        wait_until(lambda: watch.last().gripper_speed_mps > 0, timeout=5, what="opening")
+        op.set(grip_trigger=0.0)
+        wait_until(lambda: watch.last().gripper_speed_mps == 0.0, timeout=5, what="stopped")
+        o = settle(watch, 0.2)
+        assert o.grasped and o.gripper_width_m > t.gripper_width_m  # still touching, but opened
+        tighten(grasp_id=1)
+        after = settle(watch, 0.4)
+        assert after.gripper_width_m == o.gripper_width_m and not after.autonomy_allowed
+        assert "tighten ignored" in after.message
+
+        # The next grasp re-allows it.
+        force["n"] = 0.0
+        wait_until(lambda: not watch.last().grasped, timeout=5, what="grasp ended")
+        force["n"] = 6.0
+        wait_until(lambda: watch.last().grasped and watch.last().grasp_id == 2, timeout=5, what="grasp 2")
+        g2 = settle(watch, 0.2)
+        assert g2.autonomy_allowed
+        tighten(grasp_id=2, delta=0.001)
+        wait_until(lambda: watch.last().gripper_width_m < g2.gripper_width_m - 0.0009, timeout=5, what="tightened 2")
+        assert watch.last().position_m == g2.position_m
+    finally:
+        stop_world.set()
+        wt.join(2)
+
+
+def test_tightening_is_refused_while_the_operator_drives_the_gripper(commander, op, watch, zsession):
+    put_obj = lambda f: put(zsession, keys.sim_object(ROBOT), ObjectState(  # noqa: E731
+        header=header(), object_id="cube", position_m=(0.4, 0, 0.1), held=True, grip_force_n=f))
+    arm_deadman(op, watch)
+    op.set(button_a=False, index_trigger=1.0)  # operator keeps closing
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: [put_obj(3.0) for _ in iter(lambda: stop.wait(0.02), True)], daemon=True)
+    th.start()
+    try:
+        wait_until(lambda: watch.last().grasped, timeout=5, what="grasped")
+        s = settle(watch, 0.2)
+        put(zsession, keys.grasp_tighten(ROBOT), GraspTighten(header=header(), delta_m=0.005, grasp_id=s.grasp_id))
+        time.sleep(0.5)
+        # Still closing at v_g (not jumping by 5 mm at the tightening speed): the operator drives.
+        v = speed_of(watch.since(time.monotonic() - 0.3), "gripper_width_m")
+        assert -0.0055 < v < -0.0045, v
+        assert "operator is driving" in watch.last().message or watch.last().message.startswith("tighten ignored")
+    finally:
+        stop.set()
+        th.join(2)
+
+
+# ---- state stream ----------------------------------------------------------------------------------
+def test_state_published_at_100hz_or_more(commander, watch):
+    wait_until(lambda: len(watch.items) > 10, timeout=10, what="states")
+    t = time.monotonic()
+    time.sleep(2.0)
+    got = watch.since(t)
+    # 100 Hz over 2 s is 200 states; loose bound for a loaded machine, the seq numbers tell the rest.
+    assert len(got) >= 150, len(got)
+    seqs = [s.header.seq for s in got]
+    assert seqs == sorted(seqs)
+    span = (got[-1].header.stamp_ns - got[0].header.stamp_ns) / 1e9
+    assert (seqs[-1] - seqs[0]) / span >= 95, (seqs[-1] - seqs[0]) / span
+    s = got[-1]
+    assert s.backend == "kinematic" and s.mode == "idle" and s.last_command_age_ms is None
+    assert math.isclose(sum(c * c for c in s.orientation_xyzw), 1.0, rel_tol=1e-6)
+
+
+# ---- as a real process -----------------------------------------------------------------------------
+def _garbage_payloads() -> list[bytes]:
+    return [b"", b"\x00", b"\xff" * 64, b"not msgpack at all", b"\x81\xa6schema\xa3bad",
+            # well-formed envelopes of the wrong type / bad values
+            RobotState(header=header(), backend="x", position_m=(0, 0, 0), gripper_width_m=0).encode(),
+            b"\x83\xa6schema\xb3t2h.ControllerState\xa1v\x01\xa3msg\x81\xa4hand\xa4both",
+            b"\xdf\xff\xff\xff\xff" + b"\x00" * 16]
+
+
+def test_process_survives_garbage_and_stops_on_sigterm(router, zsession, tmp_path):
+    env = {"T2H_ZENOH__CONNECT": f'["{router}"]'}
+    proc = Proc(["commander", "--set", "commander.safety.watchdog_timeout_ms=150"], env=env,
+                log_path=tmp_path / "commander.log")
+    watch = states(zsession)
+    op = Operator(zsession)
+    try:
+        wait_until(lambda: watch.last() is not None, timeout=30, what="first state from the process")
+        all_keys = [keys.controller_state(ROBOT, "right"), keys.controller_state(ROBOT, "left"),
+                    keys.grasp_tighten(ROBOT), keys.estop(ROBOT), keys.sim_object(ROBOT)]
+        for _ in range(3):
+            for k in all_keys:
+                for g in _garbage_payloads():
+                    zsession.put(k, g)
+        for g in _garbage_payloads():  # the E-stop queryable too
+            replies = list(zsession.get(keys.estop(ROBOT), payload=g or None, timeout=5))
+            assert replies, "the E-stop queryable stopped answering"
+        time.sleep(0.3)
+        assert proc.alive(), proc.output()
+        s = watch.last()
+        assert not s.estop and s.mode == "idle"
+        # ...and it still does its job.
+        arm_deadman(op, watch, linear_mps=(0.0, 0.05, 0.0))
+        y0 = watch.last().position_m[1]
+        wait_until(lambda: watch.last().position_m[1] > y0 + 0.01, timeout=5, what="motion after garbage")
+        assert proc.alive()
+        n_before = len(watch.items)
+        rc = proc.stop(signal.SIGTERM, timeout=20)
+    finally:
+        op.close()
+        if proc.alive():
+            proc.stop(signal.SIGKILL)
+    out = proc.output()
+    assert rc == 0, out
+    assert "dropped bad payload" in out
+    time.sleep(0.3)
+    last = watch.last()
+    watch.close()
+    assert len(watch.items) > n_before
+    assert last.mode == "stopped", last
+    assert last.linear_mps == (0.0, 0.0, 0.0) and last.angular_radps == (0.0, 0.0, 0.0)
+
+
+def test_process_sigterm_while_moving_publishes_stopped(router, zsession, tmp_path):
+    env = {"T2H_ZENOH__CONNECT": f'["{router}"]'}
+    proc = Proc(["commander"], env=env, log_path=tmp_path / "commander.log")
+    watch = states(zsession)
+    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    op = Operator(zsession)
+    try:
+        wait_until(lambda: watch.last() is not None, timeout=30, what="first state from the process")
+        arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0), grip_trigger=1.0)
+        time.sleep(0.3)
+        rc = proc.stop(signal.SIGTERM, timeout=20)
+    finally:
+        op.close()
+        if proc.alive():
+            proc.stop(signal.SIGKILL)
+    assert rc == 0, proc.output()
+    time.sleep(0.3)
+    watch.close(), cmds.close()
+    last = watch.last()
+    assert last.mode == "stopped" and last.linear_mps == (0.0, 0.0, 0.0) and last.gripper_speed_mps == 0.0
+    c = cmds.last()
+    assert c.linear_mps == (0.0, 0.0, 0.0) and not c.deadman and c.gripper == "stop"
