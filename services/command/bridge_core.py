@@ -1,0 +1,389 @@
+"""The operator bridge's core, independent of how the headset talks to us.
+
+Two jobs, with no sockets, no Zenoh and no clock of its own (callers pass ``now_s``):
+
+1. Controller state out. A transport (the ROS-TCP server for the Quest apps, later a WebXR page)
+   turns what an app sends into :class:`HandUpdate` s: partial values of one hand in the app's own
+   frame. The core merges the latest values per client and hand, converts velocities (and the pose)
+   to the robot frame with the client's :class:`AxisMap`, and returns the fields of a
+   ``ControllerState`` to publish, but only for the client(s) that own the controls
+   (``ownership``: ``newest`` connected controller, ``first`` connected, or ``all``).
+
+2. Haptics in. The core keeps the latest feedback value and decides what each haptic sink (one
+   topic of one client: a per-hand sink, or a sink that carries the hand in the message) must
+   receive: the value on every new feedback, the same value again every ``refresh_period_s`` (the
+   headset stops a vibration by itself 2 s after the last command), and amplitude 0 as soon as the
+   feedback is stale or the haptics service is gone. A sink that stops being a target (other hand,
+   other client) gets one zero, then nothing.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Hashable, Iterable, Literal, Sequence
+
+Hand = Literal["left", "right"]
+HANDS: tuple[Hand, Hand] = ("left", "right")
+Ownership = Literal["newest", "first", "all"]
+
+#: The authors' Unity -> robot map: lin = (-x, -z, y), ang = (eul_y, -eul_z, -eul_x).
+AUTHORS_LINEAR: tuple[str, str, str] = ("-x", "-z", "y")
+AUTHORS_ANGULAR: tuple[str, str, str] = ("y", "-z", "-x")
+
+_AXIS = re.compile(r"^([+-]?)([xyz])$")
+
+
+class SampleError(ValueError):
+    """An update with values that cannot be a controller state (NaN, infinity)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Axis map
+# --------------------------------------------------------------------------------------------
+
+
+def parse_axes(spec: Sequence[str]) -> tuple[tuple[int | None, float], ...]:
+    """``("-x", "-z", "y")`` -> ((index, sign), ...); ``"0"`` gives a zero component."""
+    if len(spec) != 3:
+        raise ValueError(f"an axis map needs 3 entries, got {list(spec)!r}")
+    out = []
+    for s in spec:
+        s = str(s).strip()
+        if s == "0":
+            out.append((None, 0.0))
+            continue
+        m = _AXIS.match(s)
+        if not m:
+            raise ValueError(f"axis map entry {s!r} must be x, y, z with an optional sign, or 0")
+        out.append(("xyz".index(m.group(2)), -1.0 if m.group(1) == "-" else 1.0))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class AxisMap:
+    """Robot-frame component i = sign_i * app component index_i (for linear and angular separately).
+
+    ``position`` goes through the linear map; the quaternion's vector part through the angular map
+    (its scalar part is unchanged), which keeps it a unit quaternion.
+    """
+
+    linear: tuple[str, str, str] = AUTHORS_LINEAR
+    angular: tuple[str, str, str] = AUTHORS_ANGULAR
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_lin", parse_axes(self.linear))
+        object.__setattr__(self, "_ang", parse_axes(self.angular))
+
+    @staticmethod
+    def _apply(axes, v: Sequence[float]) -> tuple[float, float, float]:
+        return tuple(0.0 if i is None else s * float(v[i]) + 0.0 for i, s in axes)  # +0.0: no -0.0
+
+    def lin(self, v: Sequence[float]) -> tuple[float, float, float]:
+        return self._apply(self._lin, v)
+
+    def ang(self, v: Sequence[float]) -> tuple[float, float, float]:
+        return self._apply(self._ang, v)
+
+    def quat(self, q: Sequence[float]) -> tuple[float, float, float, float]:
+        return (*self.ang(q[:3]), float(q[3]))
+
+
+IDENTITY = AxisMap(("x", "y", "z"), ("x", "y", "z"))
+
+
+# --------------------------------------------------------------------------------------------
+# Controller state out
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HandUpdate:
+    """Part of one hand's controller, in the app's frame; None = not in this sample.
+
+    ``publish``: whether this sample should produce a controller state (velocities and buttons do;
+    a pose alone is only merged).
+    """
+
+    hand: Hand
+    linear: tuple[float, float, float] | None = None
+    angular: tuple[float, float, float] | None = None
+    position: tuple[float, float, float] | None = None
+    orientation: tuple[float, float, float, float] | None = None
+    button_a: bool | None = None
+    button_b: bool | None = None
+    index_trigger: float | None = None
+    grip_trigger: float | None = None
+    thumbstick: tuple[float, float] | None = None
+    publish: bool = True
+
+    def check(self) -> None:
+        for name in ("linear", "angular", "position", "orientation", "thumbstick"):
+            v = getattr(self, name)
+            if v is not None and not all(math.isfinite(float(x)) for x in v):
+                raise SampleError(f"{self.hand} {name} is not finite: {v!r}")
+        for name in ("index_trigger", "grip_trigger"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(float(v)):
+                raise SampleError(f"{self.hand} {name} is not finite: {v!r}")
+        if self.orientation is not None and sum(float(x) ** 2 for x in self.orientation) < 1e-6:
+            raise SampleError(f"{self.hand} orientation is a zero quaternion")
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return min(hi, max(lo, float(x)))
+
+
+@dataclass
+class _HandState:
+    linear: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    angular: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position: tuple[float, float, float] | None = None
+    orientation: tuple[float, float, float, float] | None = None
+    button_a: bool = False
+    button_b: bool = False
+    index_trigger: float = 0.0
+    grip_trigger: float = 0.0
+    thumbstick: tuple[float, float] = (0.0, 0.0)
+
+    def merge(self, u: HandUpdate, amap: AxisMap) -> None:
+        if u.linear is not None:
+            self.linear = amap.lin(u.linear)
+        if u.angular is not None:
+            self.angular = amap.ang(u.angular)
+        if u.position is not None:
+            self.position = amap.lin(u.position)
+        if u.orientation is not None:
+            q = amap.quat(u.orientation)
+            n = math.sqrt(sum(c * c for c in q))
+            self.orientation = tuple(c / n for c in q)
+        if u.button_a is not None:
+            self.button_a = bool(u.button_a)
+        if u.button_b is not None:
+            self.button_b = bool(u.button_b)
+        if u.index_trigger is not None:
+            self.index_trigger = _clip(u.index_trigger, 0.0, 1.0)
+        if u.grip_trigger is not None:
+            self.grip_trigger = _clip(u.grip_trigger, 0.0, 1.0)
+        if u.thumbstick is not None:
+            self.thumbstick = (_clip(u.thumbstick[0], -1.0, 1.0), _clip(u.thumbstick[1], -1.0, 1.0))
+
+    def fields(self, hand: Hand, app: str) -> dict:
+        """Keyword arguments of a ``ControllerState`` (all but the header)."""
+        return {"hand": hand, "linear_mps": self.linear, "angular_radps": self.angular, "button_a": self.button_a,
+                "button_b": self.button_b, "index_trigger": self.index_trigger, "grip_trigger": self.grip_trigger,
+                "thumbstick": self.thumbstick, "position_m": self.position, "orientation_xyzw": self.orientation,
+                "app": app[:64]}
+
+
+# --------------------------------------------------------------------------------------------
+# Haptics in
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HapticSink:
+    """Where one client wants vibration commands. ``hand`` None: the message carries the hand."""
+
+    key: Hashable  # e.g. the exact topic the app subscribed with
+    hand: Hand | None
+    kind: str  # how the transport encodes it (e.g. "quest2ros", "paper_app")
+
+
+@dataclass(frozen=True)
+class HapticSend:
+    """One vibration command for the transport to deliver: (frequency, amplitude) both in [0, 1]."""
+
+    client: Hashable
+    sink: HapticSink
+    amplitude: float
+    frequency: float
+    hand: Hand
+
+
+@dataclass
+class _Client:
+    id: Hashable
+    order: int
+    label: str = ""
+    app: str = ""
+    controls: bool = False
+    hands: dict[str, _HandState] = field(default_factory=dict)
+    sinks: dict[Hashable, HapticSink] = field(default_factory=dict)
+
+
+class BridgeCore:
+    """Clients, ownership, controller-state merging and the haptic schedule. Not thread-safe: one loop."""
+
+    def __init__(self, *, axis_maps: dict[str, AxisMap] | None = None, default_axis_map: AxisMap | None = None,
+                 ownership: Ownership = "newest", haptic_hand: Literal["left", "right", "message"] = "right",
+                 haptics_to: Literal["all", "owner"] = "all", refresh_period_s: float = 0.5):
+        if ownership not in ("newest", "first", "all"):
+            raise ValueError(f"ownership {ownership!r} must be newest, first or all")
+        if haptic_hand not in ("left", "right", "message"):
+            raise ValueError(f"haptic hand {haptic_hand!r} must be left, right or message")
+        if haptics_to not in ("all", "owner"):
+            raise ValueError(f"haptics_to {haptics_to!r} must be all or owner")
+        if not refresh_period_s > 0:
+            raise ValueError("refresh period must be > 0")
+        self.axis_maps = dict(axis_maps or {})
+        self.default_axis_map = default_axis_map or AxisMap()
+        self.ownership = ownership
+        self.haptic_hand = haptic_hand
+        self.haptics_to = haptics_to
+        self.refresh_period_s = refresh_period_s
+        self._clients: dict[Hashable, _Client] = {}
+        self._order = 0
+        self._owners: tuple[Hashable, ...] = ()
+        # haptics
+        self._feedback: tuple[float, float, Hand] | None = None  # (amplitude, frequency, hand) as received
+        self._target_hand: Hand = "right" if haptic_hand == "message" else haptic_hand
+        self._last: dict[tuple[Hashable, Hashable], tuple[float, float, Hand]] = {}
+        self._last_refresh_s: float | None = None
+        self.sends = 0
+
+    # ---- clients and ownership --------------------------------------------------------------
+    def add_client(self, client: Hashable, label: str = "") -> None:
+        self._order += 1
+        self._clients[client] = _Client(client, self._order, label)
+
+    def remove_client(self, client: Hashable) -> None:
+        c = self._clients.pop(client, None)
+        if c is None:
+            return
+        for key in c.sinks:
+            self._last.pop((client, key), None)
+        self._recompute_owners()
+
+    def set_controller(self, client: Hashable, app: str) -> None:
+        """Mark a client as a source of controls (it registered, or sent, controller data)."""
+        c = self._clients.get(client)
+        if c is None:
+            return
+        if app and not c.app:
+            c.app = app
+        if not c.controls:
+            c.controls = True
+            self._recompute_owners()
+
+    def _recompute_owners(self) -> None:
+        ctl = sorted((c for c in self._clients.values() if c.controls), key=lambda c: c.order)
+        if not ctl:
+            owners: tuple = ()
+        elif self.ownership == "newest":
+            owners = (ctl[-1].id,)
+        elif self.ownership == "first":
+            owners = (ctl[0].id,)
+        else:
+            owners = tuple(c.id for c in ctl)
+        self._owners = owners
+
+    @property
+    def owners(self) -> tuple[Hashable, ...]:
+        return self._owners
+
+    @property
+    def clients(self) -> list[Hashable]:
+        return list(self._clients)
+
+    def label(self, client: Hashable) -> str:
+        c = self._clients.get(client)
+        return "" if c is None else f"{c.label} ({c.app or 'unknown app'})"
+
+    def update(self, client: Hashable, app: str, updates: Iterable[HandUpdate]) -> list[dict]:
+        """Merge a sample; return the ``ControllerState`` fields to publish (empty unless ``client`` owns).
+
+        Raises :class:`SampleError` (nothing merged) if any value is not finite.
+        """
+        c = self._clients.get(client)
+        if c is None:
+            return []
+        updates = list(updates)
+        for u in updates:
+            u.check()
+        self.set_controller(client, app)
+        amap = self.axis_maps.get(app, self.default_axis_map)
+        out = []
+        for u in updates:
+            st = c.hands.setdefault(u.hand, _HandState())
+            st.merge(u, amap)
+            if u.publish and client in self._owners:
+                out.append(st.fields(u.hand, c.app or app))
+        return out
+
+    # ---- haptics ----------------------------------------------------------------------------
+    def add_sink(self, client: Hashable, sink: HapticSink, now_s: float, fresh: bool, alive: bool) -> list[HapticSend]:
+        """Register a haptic sink; it gets the current value at once."""
+        c = self._clients.get(client)
+        if c is None:
+            return []
+        c.sinks[sink.key] = sink
+        self._last.pop((client, sink.key), None)
+        return self._round(now_s, fresh, alive, force=False)
+
+    def remove_sink(self, client: Hashable, key: Hashable) -> None:
+        c = self._clients.get(client)
+        if c is not None and c.sinks.pop(key, None) is not None:
+            self._last.pop((client, key), None)
+
+    def set_feedback(self, amplitude: float, frequency: float, hand: Hand, now_s: float,
+                     alive: bool) -> list[HapticSend]:
+        """A new feedback value: sent to every target sink now."""
+        if not (math.isfinite(amplitude) and math.isfinite(frequency)):
+            raise SampleError("feedback amplitude/frequency not finite")
+        self._feedback = (_clip(amplitude, 0.0, 1.0), _clip(frequency, 0.0, 1.0), hand)
+        if self.haptic_hand == "message" and hand in HANDS:
+            self._target_hand = hand
+        return self._round(now_s, True, alive, force=True)
+
+    def poll(self, now_s: float, fresh: bool, alive: bool) -> list[HapticSend]:
+        """Call often: refresh when due, and zero at once when the feedback goes stale or the service goes."""
+        due = self._last_refresh_s is None or now_s - self._last_refresh_s >= self.refresh_period_s
+        return self._round(now_s, fresh, alive, force=due)
+
+    def seconds_to_refresh(self, now_s: float) -> float:
+        if self._last_refresh_s is None:
+            return 0.0
+        return max(0.0, self.refresh_period_s - (now_s - self._last_refresh_s))
+
+    def stop_all(self) -> list[HapticSend]:
+        """Zero for every sink that was last told to vibrate (on shutdown)."""
+        out = []
+        for c in self._clients.values():
+            for sink in c.sinks.values():
+                last = self._last.get((c.id, sink.key))
+                if last is not None and last[0] > 0:
+                    hand = last[2]
+                    out.append(HapticSend(c.id, sink, 0.0, 0.0, hand))
+                    self._last[(c.id, sink.key)] = (0.0, 0.0, hand)
+        self.sends += len(out)
+        return out
+
+    def effective(self, fresh: bool, alive: bool) -> tuple[float, float]:
+        """(amplitude, frequency) the operator should feel now; (0, 0) stops the vibration."""
+        if self._feedback is None or not fresh or not alive or self._feedback[0] <= 0.0:
+            return 0.0, 0.0
+        return self._feedback[0], self._feedback[1]
+
+    def _targets(self, c: _Client) -> bool:
+        return self.haptics_to == "all" or c.id in self._owners
+
+    def _round(self, now_s: float, fresh: bool, alive: bool, force: bool) -> list[HapticSend]:
+        amp, freq = self.effective(fresh, alive)
+        target = self._target_hand
+        out = []
+        for c in self._clients.values():
+            client_is_target = self._targets(c)
+            for sink in c.sinks.values():
+                hand = sink.hand or target
+                eligible = client_is_target and hand == target
+                want = (amp, freq, hand) if eligible else (0.0, 0.0, hand)
+                last = self._last.get((c.id, sink.key))
+                # A sink that is not a target gets one zero (also when it is new: explicit), then nothing.
+                if (force and eligible) or want != last:
+                    out.append(HapticSend(c.id, sink, want[0], want[1], hand))
+                    self._last[(c.id, sink.key)] = want
+        if force:
+            self._last_refresh_s = now_s
+        self.sends += len(out)
+        return out
