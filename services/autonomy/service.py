@@ -104,7 +104,10 @@ class AutonomyService(Service):
 
     def state_message(self) -> AutonomyState:
         lg = self.logic
-        return AutonomyState(header=self.out_state.header(), enabled=lg.enabled, state=lg.state,
+        # The logic's internal "tightening" (waiting for the gripper) is part of monitoring on the wire;
+        # the message says it is tightening.
+        state = "monitoring" if lg.state == "tightening" else lg.state
+        return AutonomyState(header=self.out_state.header(), enabled=lg.enabled, state=state,
                              slip_count=lg.slip_count, zeta=lg.zeta, grasp_id=lg.grasp_id,
                              p_bar={s: min(1.0, st.p_bar) for s, st in lg.s.items()}, message=lg.message[:200])
 

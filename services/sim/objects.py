@@ -158,7 +158,7 @@ OBJECTS: dict[str, ObjectSpec] = {
         # The pedicel lets go at ~2 N after ~4 mm of stretch. 6 g, mu 0.6 (moist skin).
         ObjectSpec("grape", width_m=0.020, height_m=0.022, stiffness_n_per_m=550.0, exponent=1.5, mass_kg=0.006,
                    friction=0.6, fragility_n=8.0, detach_n=2.0, detach_travel_m=0.004, shape="sphere",
-                   radius_m=0.01, slip_limit_m=0.005, description="grape berry on its stem"),
+                   radius_m=0.01, slip_limit_m=0.006, description="grape berry on its stem"),
         # Cocktail tomato on the vine, 35 mm (Table I 2.5-3.2 cm), Hertz 1.2 N at 1 mm, bruises at
         # ~30 N. Detaching at the knuckle of the pedicel: ~4 N after ~5 mm. 15 g, mu 0.6.
         ObjectSpec("tomato", width_m=0.035, height_m=0.033, stiffness_n_per_m=1200.0, exponent=1.5, mass_kg=0.015,

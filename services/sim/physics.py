@@ -286,7 +286,7 @@ class World:
         return self.scene.rest_z(self.spec, x, y)
 
     def _external(self, pos: Vec3, vel: Vec3) -> Vec3:
-        """Gravity, the support below an attached object, the attachment spring (not friction)."""
+        """Gravity, the support below the object (table, bowl, port / bunch), the attachment spring (not friction)."""
         m = self.spec.mass_kg
         f = (0.0, 0.0, -m * self.p.gravity)
         if self.attached:
@@ -294,6 +294,8 @@ class World:
             f = _add(f, _add(_mul(d, -self.k_att), _mul(vel, -self.c_att)))
             if pos[2] <= self.anchor[2] + 1e-9:
                 f = (f[0], f[1], f[2] + m * self.p.gravity)  # the port / bunch / truss carries it
+        elif pos[2] <= self._rest_z(pos[0], pos[1]) + 1e-9 and f[2] < 0:
+            f = (f[0], f[1], 0.0)  # standing on the table (or the bowl's floor): it carries the weight
         return f
 
     # ---- the step ------------------------------------------------------------------------------
@@ -324,7 +326,8 @@ class World:
             else:
                 self._substep_free(h)
         if self.in_contact:
-            self._check_lost(fingers)
+            # Sliding out while the fingers open is the operator letting go, not a drop.
+            self._check_lost(opening=fingers.width_m > prev.width_m or fingers.width_speed_mps > 0)
         self._fingers = fingers
         self.time_s += dt_s
 
@@ -338,7 +341,10 @@ class World:
             o = rotate_inv(q, _sub(self.pos, fingers.position_m))
             between = (abs(o[0]) <= self.p.pad_half_x_m and abs(o[2]) <= self.p.pad_half_z_m
                        and abs(o[1]) <= max(fingers.width_m, s.width_m) / 2)
-            if between and squeeze > 0:
+            # A grasp starts only as the fingers close past the object's width around it: fingers
+            # already narrower than the object (e.g. right after it slid out) do not grasp it again.
+            closing_onto = prev.width_m >= s.width_m or self._fingers is None
+            if between and squeeze > 0 and closing_onto:
                 self.in_contact = True
                 self.sticking = True
                 self.resting = False
@@ -369,14 +375,14 @@ class World:
         if self.attached:
             self.pos, self.vel = self.anchor, (0.0, 0.0, 0.0)  # springs back onto its stem / into its port
 
-    def _check_lost(self, fingers: Fingers) -> None:
+    def _check_lost(self, opening: bool) -> None:
         ox, _, oz = self.offset
         gx, gz = self.grip_offset
         self.slip_m = math.hypot(ox - gx, oz - gz)
         outside = abs(ox) > self.p.pad_half_x_m + self.spec.slip_limit_m or \
             abs(oz) > self.p.pad_half_z_m + self.spec.slip_limit_m
         if self.slip_m > self.spec.slip_limit_m or outside:
-            self._release(opened=False)
+            self._release(opened=opening)
 
     def _substep_held(self, p_f: Vec3, v_f: Vec3, a_f: Vec3, q: Quat, h: float) -> None:
         s = self.spec

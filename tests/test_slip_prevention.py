@@ -1,0 +1,215 @@
+"""The paper's grape scenario end to end: every service its own process over Zenoh.
+
+router, ``t2h sensor`` (driver sim), ``t2h haptics``, ``t2h autonomy``, ``t2h commander`` (kinematic
+backend, gripper starting open around the grape), ``t2h world`` (the grape on its stem). The test
+plays the operator through the controller-state stream only, as the Quest bridge would: B to
+calibrate with nothing touching, the index trigger to close at 5 mm/s until the vibration says
+the grape is held (a gentle grasp), release; then A (deadman) and an upward hand motion to pick
+the berry off its stem. With partial autonomy on, the slip is detected (SlipEvent), the grasp is
+tightened by 1 mm (GraspTighten) and the grape comes off the stem in the fingers; with it off,
+the same gentle grasp and the same lift let the grape slip out of the fingers.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import pytest
+
+from schemas import keys
+from schemas.codec import decode
+from schemas.messages import (CalibrationStatus, ControllerState, GraspTighten, HapticFeedback, Header, ObjectState,
+                              RobotState, SlipEvent)
+from services.runtime.config import ZenohConfig
+from services.runtime.service import open_session
+from services.sim import objects
+from services.sim.scene import make_scene
+
+from .util import Proc, free_port, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+ROBOT = "panda"
+#: The operator stops closing when the vibration reaches this amplitude: a gentle hold of the grape
+#: (about 1.2 N: enough to hold its 6 g, not enough to pull it off its 2 N stem).
+GENTLE_AMPLITUDE = 0.66
+LIFT_MPS = 0.015
+LIFT_S = 2.5
+
+
+class Collector:
+    def __init__(self, session, key, model):
+        self.items: list = []
+        self.model = model
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample):
+        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), self.model)))
+
+    def last(self):
+        return self.items[-1][1] if self.items else None
+
+    def msgs(self):
+        return [m for _, m in self.items]
+
+    def close(self):
+        self._sub.undeclare()
+
+
+class Operator:
+    """Publishes the right controller's state at 60 Hz; the test changes ``state`` between steps."""
+
+    def __init__(self, session, rate_hz: float = 60.0):
+        self.pub = session.declare_publisher(keys.controller_state(ROBOT, "right"), **keys.CONTROL.publisher_kwargs())
+        self.state: dict = {}
+        self.period = 1.0 / rate_hz
+        self.seq = 0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def set(self, **kw) -> None:
+        with self._lock:
+            self.state = dict(kw)
+
+    def _run(self):
+        while not self._stop.wait(self.period):
+            with self._lock:
+                kw = dict(self.state)
+            msg = ControllerState(header=Header(seq=self.seq, stamp_ns=time.time_ns(), source="test_operator"),
+                                  hand="right", app="test", **kw)
+            self.seq += 1
+            self.pub.put(msg.encode())
+
+    def close(self):
+        self._stop.set()
+        self._t.join(2)
+        self.pub.undeclare()
+
+
+@dataclass
+class Outcome:
+    slips: list = field(default_factory=list)
+    tightens: list = field(default_factory=list)
+    objects: list = field(default_factory=list)
+    min_width_m: float = 1.0
+    grip_before_lift_n: float = 0.0
+    final: ObjectState | None = None
+    logs: str = ""
+
+
+def run_grape(zsession, router: str, tmp_path, pa: bool) -> Outcome:
+    spec = objects.get("grape")
+    start = make_scene("grasp").gripper_start(spec)
+    conn = f'zenoh.connect=["{router}"]'
+    common = ["--set", conn]
+    procs = {
+        "world": ["world", *common, "--set", "world.object=grape", "--set", "world.scene=grasp"],
+        "commander": ["commander", *common,
+                      "--set", f"commander.kinematic.start_position_m={list(start.position_m)}",
+                      "--set", f"commander.kinematic.start_orientation_xyzw={list(start.orientation_xyzw)}",
+                      "--set", f"commander.kinematic.gripper_start_width_m={start.width_m}"],
+        "sensor": ["sensor", *common, "--set", "sensor.driver=sim"],
+        "haptics": ["haptics", *common],
+        "autonomy": ["autonomy", *common, "--set", f"autonomy.enabled={'true' if pa else 'false'}"],
+    }
+    run = {}
+    out = Outcome()
+    cols = {
+        "obj": Collector(zsession, keys.sim_object(ROBOT), ObjectState),
+        "robot": Collector(zsession, keys.robot_state(ROBOT), RobotState),
+        "fb": Collector(zsession, keys.haptic_feedback(ROBOT), HapticFeedback),
+        "cal": Collector(zsession, keys.calibration_status(ROBOT), CalibrationStatus),
+        "slip": Collector(zsession, keys.slip_event(ROBOT), SlipEvent),
+        "tighten": Collector(zsession, keys.grasp_tighten(ROBOT), GraspTighten),
+    }
+    op = Operator(zsession)
+    try:
+        for name, args in procs.items():
+            run[name] = Proc(args, log_path=tmp_path / f"{name}_{'pa' if pa else 'nopa'}.log")
+        fb, obj, robot = cols["fb"], cols["obj"], cols["robot"]
+        wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors and robot.last() is not None
+                   and obj.last() is not None, timeout=40, what="every service up (feedback, robot, world)")
+        assert not obj.last().held, "the gripper starts open around the grape"
+        # B with nothing touching: calibrate the tactile references and noise thresholds.
+        op.set(button_b=True)
+        time.sleep(0.15)
+        op.set()
+        wait_until(lambda: any(m.state == "calibrated" for m in cols["cal"].msgs()), timeout=20, what="calibrated")
+        # Close gently until the vibration says "held", then let go of the trigger.
+        op.set(index_trigger=1.0)
+        wait_until(lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, timeout=10, what="grasp feedback")
+        op.set()
+        time.sleep(0.8)  # the grasp settles (the autonomy takes its references)
+        assert obj.last().held and obj.last().attached, obj.last()
+        out.grip_before_lift_n = obj.last().grip_force_n
+        # Pick the berry off its stem: deadman held, hand moving up.
+        op.set(button_a=True, linear_mps=(0.0, 0.0, LIFT_MPS))
+        time.sleep(LIFT_S)
+        op.set(button_a=True)
+        time.sleep(1.0)
+        op.set()
+        time.sleep(0.3)
+        out.final = obj.last()
+        for name, p in run.items():
+            assert p.alive(), f"{name} died:\n{p.output()[-3000:]}"
+    finally:
+        op.close()
+        codes = {name: p.stop() for name, p in reversed(list(run.items()))}
+        for c in cols.values():
+            c.close()
+    out.slips = cols["slip"].msgs()
+    out.tightens = cols["tighten"].msgs()
+    out.objects = cols["obj"].msgs()
+    widths = [m.gripper_width_m for m in cols["robot"].msgs()]
+    out.min_width_m = min(widths) if widths else 1.0
+    bad = {n: c for n, c in codes.items() if c != 0}
+    assert not bad, f"unclean exits {bad}:\n" + "\n".join(run[n].output()[-2000:] for n in bad)
+    return out
+
+
+@pytest.fixture
+def router_proc(tmp_path):
+    """The router as its own process (``t2h router``) on a free loopback port."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = Proc(["router", "--set", f'router.listen=["{endpoint}"]'], log_path=tmp_path / "router.log")
+    try:
+        yield endpoint
+    finally:
+        assert proc.stop() == 0, proc.output()
+
+
+@pytest.fixture
+def session(router_proc):
+    s = open_session(ZenohConfig(mode="client", connect=[router_proc]))
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def test_grape_with_partial_autonomy_holds(router_proc, session, tmp_path):
+    out = run_grape(session, router_proc, tmp_path, pa=True)
+    start_z = make_scene("grasp").object_start(objects.get("grape"))[2]
+    f = out.final
+    print(f"PA on: grip before lift {out.grip_before_lift_n:.2f} N, slips {len(out.slips)}, "
+          f"tightens {len(out.tightens)}, min opening {out.min_width_m * 1000:.2f} mm, final {f}")
+    assert out.slips, "the autonomy saw no slip"
+    assert out.tightens and all(t.delta_m == pytest.approx(0.001) for t in out.tightens)
+    assert [s.slip_count for s in out.slips] == list(range(1, len(out.slips) + 1))
+    assert f.held and not f.attached and not f.dropped and not f.damaged, f
+    assert f.position_m[2] > start_z + 0.02, "the grape was carried up off its stem"
+    assert not any(m.dropped for m in out.objects), "never dropped"
+    assert any(m.slipping for m in out.objects), "the slip the autonomy saw happened in the world"
+
+
+def test_grape_without_partial_autonomy_slips_out(router_proc, session, tmp_path):
+    out = run_grape(session, router_proc, tmp_path, pa=False)
+    f = out.final
+    print(f"PA off: grip before lift {out.grip_before_lift_n:.2f} N, min opening {out.min_width_m * 1000:.2f} mm, "
+          f"final {f}")
+    assert not out.slips and not out.tightens, "autonomy disabled: no slip events, no tightening"
+    assert any(m.slipping for m in out.objects)
+    assert any(m.dropped for m in out.objects), "the grape slipped out of the fingers"
+    assert not f.held and f.attached and not f.damaged, f  # it stayed on its stem
