@@ -75,9 +75,15 @@ class AutonomyService(Service):
         self.logic.set_enabled(enabled)
         self.log.info("autonomy %s (%s)", "enabled" if enabled else "disabled", action)
 
-    def handle_enable(self) -> None:
+    def handle_enable(self) -> list:
+        """Apply enable/disable/toggle messages and queries; return the queries still to be answered.
+
+        Queries are answered at the end of the step (:meth:`answer`), so the reply carries the state
+        after the request *and* the input freshness have been taken into account.
+        """
         for rec in self.enable_in.take():
             self.apply(rec.msg.action)
+        pending = []
         while True:
             q = self.enable_q.try_recv()
             if q is None:
@@ -92,8 +98,18 @@ class AutonomyService(Service):
                     q.reply_err(f"bad AutonomyEnable: {exc}".encode())
                     q.drop()
                     continue
-            q.reply(keys.autonomy_enable(self.robot), self.state_message().encode())
-            q.drop()
+            pending.append(q)
+        return pending
+
+    def answer(self, queries: list) -> None:
+        if not queries:
+            return
+        payload = self.state_message().encode()
+        for q in queries:
+            try:
+                q.reply(keys.autonomy_enable(self.robot), payload)
+            finally:
+                q.drop()
 
     def freshness(self) -> tuple[bool, str]:
         stale = [f"{s} frames" for s, i in self.frames.items() if i.fresh() is None]
@@ -112,7 +128,7 @@ class AutonomyService(Service):
                              p_bar={s: min(1.0, st.p_bar) for s, st in lg.s.items()}, message=lg.message[:200])
 
     def step(self) -> None:
-        self.handle_enable()
+        queries = self.handle_enable()
         # Decode everything that arrived first: fresh() below only looks at what is decoded.
         new_frames = {s: inp.take() for s, inp in self.frames.items()}
         robot = self.robot_in.fresh()
@@ -147,6 +163,7 @@ class AutonomyService(Service):
                     continue
                 if slip is not None:
                     self.on_slip(slip)
+        self.answer(queries)
         self.publish_state()
 
     def on_slip(self, slip) -> None:
