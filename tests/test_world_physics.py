@@ -97,8 +97,12 @@ def test_springs_in_series(name):
         prev = f
         assert g.squeeze(f) == pytest.approx(s, rel=1e-6)
         # The same force through the object and both gels: their compressions add up to the squeeze.
-        assert o.compression_m(f) + 2 * g.gel_depth(f) == pytest.approx(s, rel=1e-6)
+        assert g.object_compression(f) + 2 * g.gel_depth(f) == pytest.approx(s, rel=1e-6)
+        assert g.object_compression(f) == pytest.approx(o.compression_m(f), rel=1e-6)
     assert g.force(0.0) == 0.0 and g.force(-0.001) == 0.0
+    # Closing the hand completely cannot pass through the object: it ends squashed solid, far above
+    # the Franka Hand's 70 N, where the hand stalls.
+    assert g.force(o.width_m) > 70.0
 
 
 def test_no_contact_until_the_fingers_reach_the_object():
@@ -292,3 +296,10 @@ def test_grape_scenario_gentle_grasp_slips_and_one_tightening_saves_it():
     st = pa.world.status()
     assert st.held and not st.attached and not st.dropped and not st.damaged
     assert max(s.slip_m for s in pa.trace) < pa.spec.slip_limit_m
+
+
+def test_docs_objects_table_is_in_sync():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "world.md").read_text()
+    assert objects.markdown_table() in doc, "regenerate the table in docs/world.md from objects.markdown_table()"

@@ -178,3 +178,18 @@ def get(name: str) -> ObjectSpec:
         return OBJECTS[name]
     except KeyError:
         raise ValueError(f"unknown object {name!r}; one of {', '.join(NAMES)}") from None
+
+
+def markdown_table() -> str:
+    """The objects as a Markdown table (docs/world.md embeds exactly this; a test keeps them in sync)."""
+    rows = ["| object | width [mm] | F at 1 mm [N], exponent | mass [g] | friction | fragility [N] "
+            "| detach [N] (travel [mm]) | shape, radius [mm] | slip limit [mm] |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for name in NAMES:
+        o = OBJECTS[name]
+        detach = f"{o.detach_n:g} ({o.detach_travel_m * 1000:g})" if o.detach_n > 0 else "-"
+        rows.append(f"| {name} ({o.description}) | {o.width_m * 1000:g} | "
+                    f"{o.stiffness_n_per_m * REF_COMPRESSION_M:g}, {o.exponent:g} | {o.mass_kg * 1000:g} | "
+                    f"{o.friction:g} | {o.fragility_n:g} | {detach} | {o.shape}, {o.radius_m * 1000:g} | "
+                    f"{o.slip_limit_m * 1000:g} |")
+    return "\n".join(rows) + "\n"

@@ -97,6 +97,10 @@ class PhysicsParams:
     #: Beyond this indentation the gel bottoms out on its rigid backing [m].
     gel_max_depth_m: float = 0.0025
     gel_hard_n_per_m: float = 200000.0
+    #: Beyond this compression (fraction of its width) an object is squashed solid [-] ...
+    max_object_strain: float = 0.6
+    #: ... and this stiff [N/m] (the hand then stalls at its force limit instead of closing through it).
+    solid_n_per_m: float = 500000.0
     #: Half-size of the gel pads: an object whose centre lies within it (gripper x, z) is between them [m].
     pad_half_x_m: float = 0.009
     pad_half_z_m: float = 0.012
@@ -198,8 +202,17 @@ class GripModel:
             return REF_COMPRESSION_M * (force / self.gel_k) ** (2.0 / 3.0)
         return self.p.gel_max_depth_m + (force - self.gel_f_max) / self.p.gel_hard_n_per_m
 
+    def object_compression(self, force: float) -> float:
+        """The object's own compression; beyond ``max_object_strain`` of its width it is solid."""
+        s = self.spec
+        c_max = self.p.max_object_strain * s.width_m
+        f_max = s.force_n(c_max)
+        if force <= f_max:
+            return s.compression_m(force)
+        return c_max + (force - f_max) / self.p.solid_n_per_m
+
     def squeeze(self, force: float) -> float:
-        return self.spec.compression_m(force) + 2.0 * self.gel_depth(force)
+        return self.object_compression(force) + 2.0 * self.gel_depth(force)
 
     def force(self, squeeze_m: float) -> float:
         """The grip force for a squeeze (object width minus gripper width) [N]."""
