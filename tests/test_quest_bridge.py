@@ -307,6 +307,11 @@ def test_paper_app_first_ownership_custom_axis_map_and_haptic_hand_from_the_mess
     hs.set(0.25, 1.0, hand="right")
     wait_until(lambda: 0.25 in [round(a, 6) for a in amps(q2r, "right", t)], WAIT, what="switch to the right hand")
     wait_until(lambda: 0.0 in amps(q2r, "left", t), WAIT, what="the left hand is stopped")
+    # the paper app's single topic: a zero for the old hand, then the new hand
+    wait_until(lambda: 0.0 in amps(paper, "left", t) and 0.25 in [round(a, 6) for a in amps(paper, "right", t)],
+               WAIT, what="paper app: left stopped, right vibrating")
+    switch = [(h.hand, round(h.amplitude, 6)) for h in paper.haptics() if h.t >= t]
+    assert switch.index(("left", 0.0)) < switch.index(("right", 0.25))
     assert paper.errors() == [] and q2r.errors() == []
 
 
@@ -435,3 +440,44 @@ def test_busy_port_exits_with_a_plain_error(bridges, tmp_path):
     assert rc == 2
     out = b2.proc.output()
     assert "cannot listen" in out and "Traceback" not in out
+
+
+# ------------------------------------------------------------------------------------------------
+# the transport-independent core (pure logic, no sockets): what a WebXR transport would reuse
+# ------------------------------------------------------------------------------------------------
+
+
+def test_core_axis_maps_ownership_and_haptic_targets():
+    from services.command.bridge_core import AxisMap, BridgeCore, HandUpdate, HapticSink, SampleError, parse_axes
+
+    assert AxisMap().lin((1.0, 2.0, 3.0)) == (-1.0, -3.0, 2.0)
+    assert AxisMap().ang((1.0, 2.0, 3.0)) == (2.0, -3.0, -1.0)
+    assert AxisMap(("0", "x", "-y")).lin((1.0, 2.0, 3.0)) == (0.0, 1.0, -2.0)
+    for bad in (("x", "y"), ("x", "y", "w"), ("x", "y", "--z")):
+        with pytest.raises(ValueError):
+            parse_axes(bad)
+
+    core = BridgeCore(ownership="all", haptics_to="owner")
+    for cid in (1, 2, 3):
+        core.add_client(cid, f"peer{cid}")
+    assert core.update(1, "quest2ros", [HandUpdate("right", index_trigger=2.0)])[0]["index_trigger"] == 1.0
+    core.update(2, "quest2ros", [HandUpdate("right", button_a=True)])
+    assert core.owners == (1, 2)  # client 3 never sent controls
+    with pytest.raises(SampleError):
+        core.update(1, "quest2ros", [HandUpdate("right", linear=(0.0, math.nan, 0.0))])
+    with pytest.raises(SampleError):
+        core.update(1, "quest2ros", [HandUpdate("right", orientation=(0.0, 0.0, 0.0, 0.0))])
+    # haptics only to owners: client 3 (not an owner) gets one zero, then nothing
+    for cid in (1, 2, 3):
+        core.add_sink(cid, HapticSink("q2r_right_hand_haptic_feedback", "right", "quest2ros"), 0.0, True, True)
+    sends = core.set_feedback(0.5, 1.0, "right", 1.0, alive=True)
+    assert sorted((s.client, s.amplitude) for s in sends) == [(1, 0.5), (2, 0.5)]
+    assert core.poll(1.1, fresh=True, alive=True) == []                     # not due yet
+    assert {s.client for s in core.poll(1.6, fresh=True, alive=True)} == {1, 2}  # refresh
+    assert {(s.client, s.amplitude) for s in core.poll(1.7, fresh=False, alive=True)} == {(1, 0.0), (2, 0.0)}
+    core.set_feedback(0.25, 1.0, "right", 2.0, alive=True)
+    stops = core.stop_all()
+    assert sorted((s.client, s.amplitude) for s in stops) == [(1, 0.0), (2, 0.0)]
+    assert core.stop_all() == []
+    core.remove_client(2)
+    assert core.owners == (1,)

@@ -379,6 +379,9 @@ class BridgeCore:
                 eligible = client_is_target and hand == target
                 want = (amp, freq, hand) if eligible else (0.0, 0.0, hand)
                 last = self._last.get((c.id, sink.key))
+                if sink.hand is None and last is not None and last[2] != hand and last[0] > 0:
+                    # The message names the hand: stop the hand that was vibrating before moving on.
+                    out.append(HapticSend(c.id, sink, 0.0, 0.0, last[2]))
                 # A sink that is not a target gets one zero (also when it is new: explicit), then nothing.
                 if (force and eligible) or want != last:
                     out.append(HapticSend(c.id, sink, want[0], want[1], hand))
