@@ -19,8 +19,8 @@ import pytest
 
 from schemas import keys
 from schemas.codec import decode
-from schemas.messages import (CalibrationStatus, ControllerState, GraspTighten, HapticFeedback, Header, ObjectState,
-                              RobotState, SlipEvent)
+from schemas.messages import (CalibrationStatus, ControllerState, GraspTighten, HapticFeedback, Header, Health,
+                              ObjectState, RobotState, SlipEvent)
 from services.runtime.config import ZenohConfig
 from services.runtime.service import open_session
 from services.sim import objects
@@ -96,14 +96,18 @@ class Outcome:
     min_width_m: float = 1.0
     grip_before_lift_n: float = 0.0
     final: ObjectState | None = None
+    tighten_applied: int = 0
+    tighten_ignored: int = 0
     logs: str = ""
 
 
-def run_grape(zsession, router: str, tmp_path, pa: bool) -> Outcome:
+def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> Outcome:
+    """One trial; ``speed`` > 1 runs every service on the shared clock that much faster."""
     spec = objects.get("grape")
     start = make_scene("grasp").gripper_start(spec)
     conn = f'zenoh.connect=["{router}"]'
-    common = ["--set", conn]
+    common = ["--set", conn, "--set", f"clock.speed={speed}", "--set", f"clock.epoch_ns={time.time_ns()}",
+              "--set", "health_rate_hz=5"]
     procs = {
         "world": ["world", *common, "--set", "world.object=grape", "--set", "world.scene=grasp"],
         "commander": ["commander", *common,
@@ -123,8 +127,9 @@ def run_grape(zsession, router: str, tmp_path, pa: bool) -> Outcome:
         "cal": Collector(zsession, keys.calibration_status(ROBOT), CalibrationStatus),
         "slip": Collector(zsession, keys.slip_event(ROBOT), SlipEvent),
         "tighten": Collector(zsession, keys.grasp_tighten(ROBOT), GraspTighten),
+        "cmd_health": Collector(zsession, keys.health(ROBOT, "commander", "commander"), Health),
     }
-    op = Operator(zsession)
+    op = Operator(zsession, rate_hz=60.0 * speed)  # 60 Hz of simulated time
     try:
         for name, args in procs.items():
             run[name] = Proc(args, log_path=tmp_path / f"{name}_{'pa' if pa else 'nopa'}.log")
@@ -134,24 +139,27 @@ def run_grape(zsession, router: str, tmp_path, pa: bool) -> Outcome:
         assert not obj.last().held, "the gripper starts open around the grape"
         # B with nothing touching: calibrate the tactile references and noise thresholds.
         op.set(button_b=True)
-        time.sleep(0.15)
+        time.sleep(0.15 / speed)
         op.set()
         wait_until(lambda: any(m.state == "calibrated" for m in cols["cal"].msgs()), timeout=20, what="calibrated")
         # Close gently until the vibration says "held", then let go of the trigger.
         op.set(index_trigger=1.0)
         wait_until(lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, timeout=10, what="grasp feedback")
         op.set()
-        time.sleep(0.8)  # the grasp settles (the autonomy takes its references)
+        time.sleep(0.8 / speed)  # the grasp settles (the autonomy takes its references)
         assert obj.last().held and obj.last().attached, obj.last()
         out.grip_before_lift_n = obj.last().grip_force_n
         # Pick the berry off its stem: deadman held, hand moving up.
         op.set(button_a=True, linear_mps=(0.0, 0.0, LIFT_MPS))
-        time.sleep(LIFT_S)
+        time.sleep(LIFT_S / speed)
         op.set(button_a=True)
-        time.sleep(1.0)
+        time.sleep(1.0 / speed)
         op.set()
-        time.sleep(0.3)
+        time.sleep(0.3 / speed)
         out.final = obj.last()
+        h = cols["cmd_health"].last()
+        out.tighten_applied = h.counters.get("tighten_applied", 0) if h else -1
+        out.tighten_ignored = h.counters.get("tighten_ignored", 0) if h else -1
         for name, p in run.items():
             assert p.alive(), f"{name} died:\n{p.output()[-3000:]}"
     finally:
@@ -194,9 +202,11 @@ def test_grape_with_partial_autonomy_holds(router_proc, session, tmp_path):
     start_z = make_scene("grasp").object_start(objects.get("grape"))[2]
     f = out.final
     print(f"PA on: grip before lift {out.grip_before_lift_n:.2f} N, slips {len(out.slips)}, "
-          f"tightens {len(out.tightens)}, min opening {out.min_width_m * 1000:.2f} mm, final {f}")
+          f"tightens {len(out.tightens)} (commander applied {out.tighten_applied}, ignored {out.tighten_ignored}), "
+          f"max slip {max(m.slip_m for m in out.objects) * 1000:.2f} mm, min opening {out.min_width_m * 1000:.2f} mm, final {f}")
     assert out.slips, "the autonomy saw no slip"
     assert out.tightens and all(t.delta_m == pytest.approx(0.001) for t in out.tightens)
+    assert out.tighten_applied >= 1, "the commander narrowed the gripper"
     assert [s.slip_count for s in out.slips] == list(range(1, len(out.slips) + 1))
     assert f.held and not f.attached and not f.dropped and not f.damaged, f
     assert f.position_m[2] > start_z + 0.02, "the grape was carried up off its stem"
