@@ -175,7 +175,7 @@ def test_attached_object_is_detached_and_a_failed_pull_is_retried_harder():
     phases = [e.what for e in brain.events]
     assert "detach" in phases
     assert brain.attempts >= 2 or brain.regrips >= 1
-    assert brain.target_f > brain.traits.target_f  # it squeezes harder after the failure
+    assert w.spec.width_m - w.min_width >= 0.005  # it ended up squeezing hard enough to detach it
 
 
 def test_a_felt_slip_makes_the_operator_stop_and_squeeze_harder():

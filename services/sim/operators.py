@@ -78,7 +78,10 @@ class OperatorProfile:
     target_f: float  # vibration at which they stop closing
     target_f_sd: float
     slip_drop: float  # relative drop of the vibration they notice as a slip (0.3 = f below 70 % of the hold level)
-    regrip_extra_f: float  # after a noticed slip they squeeze until f reaches target + this
+    regrip_extra_f: float  # after a noticed slip they squeeze until f has grown by this ...
+    regrip_s: float  # ... and for at least this long
+    extra_squeeze_s: float  # they keep closing this long after the vibration reached their target
+    see_slide_m: float  # an object sliding this far in the fingers is seen slipping
     preclose: bool  # close the gripper to about the object's size while approaching
     preclose_margin_m: float  # ... leaving this much room
     settle_s: float  # how long they hold still to check a fresh grasp before pulling / lifting
@@ -99,6 +102,7 @@ class OperatorProfile:
             target_f=min(0.92, pos(self.target_f, self.target_f_sd, 0.3)),
             settle_s=pos(self.settle_s, self.settle_sd_s, 0.1),
             hesitation_s=pos(self.hesitation_s, 0.3 * self.hesitation_s, 0.0),
+            extra_squeeze_s=pos(self.extra_squeeze_s, 0.3 * self.extra_squeeze_s, 0.0),
         )
 
 
@@ -109,6 +113,7 @@ class RunTraits:
     target_f: float
     settle_s: float
     hesitation_s: float
+    extra_squeeze_s: float
 
 
 PROFILES: dict[str, OperatorProfile] = {
@@ -117,25 +122,25 @@ PROFILES: dict[str, OperatorProfile] = {
         # An author of the paper: quick, steady, pre-closes while approaching, a moderate squeeze.
         OperatorProfile("experienced", True, reaction_s=0.25, reaction_sd_s=0.04, hand_gain_per_s=1.6,
                         hand_speed_mps=0.085, hand_speed_sd=0.08, tremor_mps=0.003, target_f=0.55, target_f_sd=0.03,
-                        slip_drop=0.25, regrip_extra_f=0.06, preclose=True, preclose_margin_m=0.008, settle_s=0.6,
+                        slip_drop=0.25, regrip_extra_f=0.03, regrip_s=0.3, extra_squeeze_s=0.15, see_slide_m=0.006, preclose=True, preclose_margin_m=0.008, settle_s=0.6,
                         settle_sd_s=0.15, position_tol_m=0.006, pull_speed_mps=0.02, hesitation_s=0.4,
                         description="familiar with T2H (an author): quick, steady, moderate squeeze"),
         # Non-experienced user 1 (the paper: PA off): slower, shakier, squeezes harder, notices slips late.
         OperatorProfile("novice_1", False, reaction_s=0.45, reaction_sd_s=0.08, hand_gain_per_s=1.0,
                         hand_speed_mps=0.055, hand_speed_sd=0.15, tremor_mps=0.006, target_f=0.65, target_f_sd=0.05,
-                        slip_drop=0.35, regrip_extra_f=0.08, preclose=False, preclose_margin_m=0.015, settle_s=1.2,
+                        slip_drop=0.35, regrip_extra_f=0.04, regrip_s=0.5, extra_squeeze_s=0.4, see_slide_m=0.01, preclose=False, preclose_margin_m=0.015, settle_s=1.2,
                         settle_sd_s=0.4, position_tol_m=0.008, pull_speed_mps=0.03, hesitation_s=1.2,
                         description="first time with T2H: slow, shaky, squeezes hard, notices slips late"),
         # Non-experienced user 2 (the paper: PA on): a little quicker than user 1, pre-closes partly.
         OperatorProfile("novice_2", False, reaction_s=0.40, reaction_sd_s=0.07, hand_gain_per_s=1.1,
                         hand_speed_mps=0.06, hand_speed_sd=0.12, tremor_mps=0.005, target_f=0.62, target_f_sd=0.05,
-                        slip_drop=0.3, regrip_extra_f=0.08, preclose=True, preclose_margin_m=0.02, settle_s=1.0,
+                        slip_drop=0.3, regrip_extra_f=0.04, regrip_s=0.45, extra_squeeze_s=0.3, see_slide_m=0.009, preclose=True, preclose_margin_m=0.02, settle_s=1.0,
                         settle_sd_s=0.3, position_tol_m=0.008, pull_speed_mps=0.03, hesitation_s=1.0,
                         description="first time with T2H: cautious, pre-closes with a wide margin"),
         # A third non-experienced style (not in the paper's protocol; selectable): light-handed and hesitant.
         OperatorProfile("novice_light", False, reaction_s=0.5, reaction_sd_s=0.1, hand_gain_per_s=0.9,
                         hand_speed_mps=0.05, hand_speed_sd=0.15, tremor_mps=0.007, target_f=0.45, target_f_sd=0.05,
-                        slip_drop=0.4, regrip_extra_f=0.1, preclose=False, preclose_margin_m=0.015, settle_s=1.5,
+                        slip_drop=0.4, regrip_extra_f=0.04, regrip_s=0.4, extra_squeeze_s=0.05, see_slide_m=0.012, preclose=False, preclose_margin_m=0.015, settle_s=1.5,
                         settle_sd_s=0.5, position_tol_m=0.01, pull_speed_mps=0.035, hesitation_s=1.5,
                         description="first time with T2H: squeezes too lightly, hesitant"),
     )
@@ -255,6 +260,9 @@ class OperatorBrain:
         self.pull_start_z: float | None = None
         self.obj_start_z: float | None = None
         self._close_hist: collections.deque[tuple[float, float, float]] = collections.deque()
+        self.extra_squeeze_s = self.traits.extra_squeeze_s
+        self._reached_t: float | None = None  # when the vibration reached the target in this closing
+        self._regrip_from_f = 0.0
         self._last_perceived: Observation | None = None
         self.result = "running"
 
@@ -273,7 +281,26 @@ class OperatorBrain:
     # ---- helpers ---------------------------------------------------------------------------
     def _go(self, phase: str, t: float, detail: str = "") -> None:
         self.events.append(Event(round(t, 3), phase, detail))
+        if phase == "recover" and self.phase != "recover":
+            # It got away: next time they squeeze harder and longer.
+            self.target_f = min(0.95, self.target_f + self.profile.regrip_extra_f)
+            self.extra_squeeze_s += 0.3
         self.phase, self.phase_t = phase, t
+
+    def _start_close(self, t: float, regrip: bool, f_now: float = 0.0) -> None:
+        self._close_hist.clear()
+        self._reached_t = None
+        self._regrip_from_f = f_now
+        if not regrip:
+            self.obj_offset = None
+        self._go("close", t)
+
+    def _object_slides(self, tcp: Vec3, obj: Vec3) -> bool:
+        """Visibly sliding in the fingers (but not yet gone)."""
+        if self.obj_offset is None:
+            return False
+        d = float(np.linalg.norm(np.array(obj) - np.array(tcp) - self.obj_offset))
+        return self.profile.see_slide_m < d
 
     def _hand_towards(self, tcp: Vec3, target: Vec3, dt: float, speed: float | None = None) -> Vec3:
         p = self.profile
@@ -367,29 +394,34 @@ class OperatorBrain:
             target = (obj[0], obj[1], plan.grasp_z(obj[2]))
             v = self._hand_towards(tcp, target, dt, speed=min(tr.hand_speed_mps, 0.05))
             if self._near(tcp, target):
-                self.obj_offset = np.array(obj) - np.array(tcp)
                 self.obj_start_z = obj[2]
-                self._close_hist.clear()
-                self._go("close", t)
+                self._start_close(t, regrip=False)
                 return Controls((0.0, 0.0, 0.0), a)
             return Controls(v, a)
 
         if ph == "close":
-            # Hold the back trigger until the vibration reaches their target (perceived late: overshoot).
+            # Hold the back trigger until the vibration reaches their target, and a little longer
+            # (how hard they squeeze); they perceive f late, so they also overshoot by v_g x delay.
+            # A regrip after a felt slip: squeeze until f has clearly grown, and for a while.
             self._close_hist.append((t, f, width))
             while self._close_hist and self._close_hist[0][0] < t - 1.5:
                 self._close_hist.popleft()
-            if since < tr.hesitation_s * 0.5:
+            if since < tr.hesitation_s * 0.5 and self.resume_phase is None:
                 return Controls((0.0, 0.0, 0.0), a)
             stalled = (len(self._close_hist) > 5 and since > 2.0
                        and abs(self._close_hist[0][2] - width) < 0.0003)
-            plateau = (f > 0.3 and since > 2.0 and len(self._close_hist) > 5
-                       and f - self._close_hist[0][1] < 0.01)
-            if f >= self.target_f or stalled or plateau:
+            if self.resume_phase is None:
+                reached = f >= self.target_f
+                hold_on = self.extra_squeeze_s
+            else:
+                reached = f >= min(0.97, self._regrip_from_f + self.profile.regrip_extra_f) and since >= self.profile.regrip_s
+                hold_on = 0.0
+            if reached and self._reached_t is None:
+                self._reached_t = t
+            if stalled or (self._reached_t is not None and t - self._reached_t >= hold_on):
                 self.f_hold = f
                 self.f_peak = f
-                self._go("settle", t, f"f={f:.2f} target={self.target_f:.2f}{' stalled' if stalled else ''}"
-                         f"{' plateau' if plateau else ''}")
+                self._go("settle", t, f"f={f:.2f} target={self.target_f:.2f}{' stalled' if stalled else ''}")
                 return Controls((0.0, 0.0, 0.0), a)
             if width < 0.002:
                 self._go("recover", t, "closed on nothing")
@@ -398,14 +430,21 @@ class OperatorBrain:
 
         if ph == "settle":
             self.f_peak = max(self.f_peak, f)
-            if since >= tr.settle_s:
+            if since >= (tr.settle_s if self.resume_phase is None else 0.5 * tr.settle_s):
                 self.f_hold = max(self.f_hold, f)
+                if f < 0.12:
+                    self._go("recover", t, "nothing felt")
+                    return Controls((0.0, 0.0, 0.0), a)
+                if self.obj_offset is None:
+                    # Where the object sits in the fingers, as they see it now.
+                    self.obj_offset = np.array(obj) - np.array(tcp)
                 if self.spec.attached_at_start and self.resume_phase is None and self.obj_start_z is not None \
                         and abs(obj[2] - self.obj_start_z) < 0.01:
                     self.pull_start_z = tcp[2]
                     self._go("detach", t)
                 elif self.resume_phase is not None:
                     nxt, self.resume_phase = self.resume_phase, None
+                    self.obj_offset = np.array(obj) - np.array(tcp)
                     self._go(nxt, t, "resumed after regrip")
                 else:
                     self._go("lift", t)
@@ -414,21 +453,24 @@ class OperatorBrain:
         # From here on the object is (supposed to be) in the fingers: watch the vibration and the object.
         if ph in ("detach", "lift", "carry", "lower"):
             self.f_peak = max(self.f_peak, f)
-            if self._object_dropped(tcp, obj) and not (ph == "detach" and self.spec.attached_at_start
-                                                       and abs(obj[2] - (self.obj_start_z or obj[2])) < 0.005):
-                if self._in_bowl(obj):
+            gone = f < 0.12 and self.f_hold > 0.2  # the vibration has stopped: nothing in the fingers
+            if gone or (self._object_dropped(tcp, obj) and not (
+                    ph == "detach" and abs(obj[2] - (self.obj_start_z or obj[2])) < 0.005)):
+                if self._in_bowl(obj) and ph == "lower":
                     self._go("release", t, "it fell into the bowl")
                 else:
                     self.drops_seen += 1
-                    self._go("recover", t, "saw it drop")
+                    self._go("recover", t, "felt it go" if gone else "saw it drop")
                 return Controls((0.0, 0.0, 0.0), a)
-            if self.f_hold > 0.2 and f < self.f_hold * (1.0 - self.profile.slip_drop):
-                # The vibration dropped: it is slipping. Stop and squeeze harder.
+            felt = self.f_hold > 0.2 and f < self.f_hold * (1.0 - self.profile.slip_drop)
+            seen = self._object_slides(tcp, obj)
+            if felt or seen:
+                # It is slipping: stop and squeeze harder.
                 self.regrips += 1
-                self.target_f = min(0.95, max(self.target_f, self.f_hold) + self.profile.regrip_extra_f)
                 self.resume_phase = ph
-                self._close_hist.clear()
-                self._go("close", t, f"felt a slip (f {self.f_hold:.2f} -> {f:.2f})")
+                self._start_close(t, regrip=True, f_now=f)
+                self.events[-1].detail = (f"felt a slip (f {self.f_hold:.2f} -> {f:.2f})" if felt
+                                          else "saw it slide in the fingers")
                 return Controls((0.0, 0.0, 0.0), a)
 
         if ph == "detach":
@@ -497,7 +539,6 @@ class OperatorBrain:
             # Open, go up a little, look where it is, and start again.
             self.obj_offset = None
             self.resume_phase = None
-            self.target_f = min(0.95, self.target_f + 0.5 * self.profile.regrip_extra_f)  # harder next time
             if self.attempts >= self.max_attempts:
                 self.result = "gave_up"
                 self._go("failed", t, f"{self.attempts} attempts")
