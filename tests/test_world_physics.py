@@ -303,3 +303,30 @@ def test_docs_objects_table_is_in_sync():
 
     doc = (Path(__file__).resolve().parent.parent / "docs" / "world.md").read_text()
     assert objects.markdown_table() in doc, "regenerate the table in docs/world.md from objects.markdown_table()"
+
+
+@pytest.mark.parametrize("mode", ["count", "knock"])
+def test_touching_the_obstacle(mode):
+    rig = Rig("plum")
+    rig.world = World(rig.spec, rig.scene, PhysicsParams(obstacle=mode))
+    rig.step()
+    o = rig.spec
+    rig.set_width_for(3 * o.weight_n / (2 * o.friction))
+    rig.move((0.0, 0.0, 0.05))  # 5 cm up: lower than the 19 cm mustard bottle
+    assert rig.world.events.obstacle_hits == 0
+    rig.move((0.0, 0.2, 0.0))  # straight through it
+    assert rig.world.events.obstacle_hits == 1
+    st = rig.world.status()
+    if mode == "count":
+        assert st.held and not st.dropped
+    else:
+        assert st.dropped and not st.held
+
+
+def test_going_over_the_obstacle_touches_nothing():
+    rig = Rig("plum")
+    o = rig.spec
+    rig.set_width_for(3 * o.weight_n / (2 * o.friction))
+    rig.move((0.0, 0.0, 0.22))  # above the bottle (19 cm) with the plum below the fingers
+    rig.move((0.0, rig.scene.bowl.center_xy[1] - rig.pos[1], 0.0))
+    assert rig.world.events.obstacle_hits == 0 and rig.world.status().held

@@ -25,6 +25,9 @@ The model, briefly (docs/world.md has the full description):
   of the weight. An attached object that is not gripped sits at its anchor.
 - **Free object.** Released (the fingers open) or dropped, it falls under gravity and comes to rest
   on the table or, if it lands within the bowl, on the bowl's floor (``in_bowl``).
+- **Obstacle.** The hand or the object touching the mustard bottle is counted
+  (``events.obstacle_hits``, ``hitting_obstacle``); with ``obstacle="knock"`` a held object is
+  knocked out of the fingers (a drop).
 """
 from __future__ import annotations
 
@@ -110,6 +113,12 @@ class PhysicsParams:
     attach_damping_ratio: float = 0.5
     #: Relative speed below which a sliding object can stick again [m/s].
     stick_speed_mps: float = 2e-4
+    #: What touching the obstacle does: "count" (counted and flagged only), "knock" (a held object
+    #: is knocked out of the fingers: a drop), "off" (not checked).
+    obstacle: str = "count"
+    #: The hand around the TCP, for obstacle checks: radius beyond the fingers' half-width, height above the TCP [m].
+    hand_margin_m: float = 0.01
+    hand_height_m: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -165,6 +174,7 @@ class Events:
     detached: int = 0
     damage: int = 0
     landings: int = 0
+    obstacle_hits: int = 0
 
 
 def vary(spec: ObjectSpec, variation: float, seed: int) -> ObjectSpec:
@@ -259,6 +269,7 @@ class World:
         self.slip_m = 0.0
         self.in_bowl = self.resting and scene.bowl.contains(self.pos[0], self.pos[1])
         self.events = Events()
+        self.hitting_obstacle = False
         self._fingers: Fingers | None = None
         self.time_s = 0.0
 
@@ -338,6 +349,7 @@ class World:
                 self._substep_held(p_f, v_f, fingers.accel_mps2, q, h)
             else:
                 self._substep_free(h)
+        self._check_obstacle(fingers)
         if self.in_contact:
             # Sliding out while the fingers open is the operator letting go, not a drop.
             self._check_lost(opening=fingers.width_m > prev.width_m or fingers.width_speed_mps > 0)
@@ -387,6 +399,28 @@ class World:
             self.events.drops += 1
         if self.attached:
             self.pos, self.vel = self.anchor, (0.0, 0.0, 0.0)  # springs back onto its stem / into its port
+
+    def touching_obstacle(self, fingers: Fingers) -> bool:
+        """Does the hand (a cylinder around the fingers) or the object overlap the obstacle?"""
+        ob, tz = self.scene.obstacle, self.scene.table_z_m
+        x, y, z = fingers.position_m
+        p = self.p
+        hand = ob.hits_cylinder(x, y, fingers.width_m / 2 + p.hand_margin_m, z - p.pad_half_z_m, z + p.hand_height_m, tz)
+        ox, oy, oz = self.pos
+        h = self.spec.height_m / 2
+        obj = ob.hits_cylinder(ox, oy, self.spec.width_m / 2, oz - h, oz + h, tz)
+        return hand or obj
+
+    def _check_obstacle(self, fingers: Fingers) -> None:
+        if self.p.obstacle == "off":
+            return
+        hit = self.touching_obstacle(fingers)
+        if hit and not self.hitting_obstacle:
+            self.events.obstacle_hits += 1
+            if self.p.obstacle == "knock" and self.in_contact:
+                self.slip_m = self.spec.slip_limit_m
+                self._release(opened=False)
+        self.hitting_obstacle = hit
 
     def _check_lost(self, opening: bool) -> None:
         ox, _, oz = self.offset

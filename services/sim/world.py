@@ -59,6 +59,9 @@ class WorldConfig(Frozen):
     table_z_m: float = Field(0.0, description="height of the table top in the robot base frame [m]")
     gel_k_n: float = Field(4.0, gt=0, description="gel force at 1 mm indentation by a 10 mm sphere [N]")
     substep_ms: float = Field(0.5, gt=0, le=5, description="physics integration sub-step [ms]")
+    obstacle: Literal["count", "knock", "off"] = Field(
+        "count", description="touching the mustard bottle: 'count' (health counter and flag), 'knock' (a held "
+        "object is knocked out of the fingers), 'off'")
 
     @field_validator("sensors")
     @classmethod
@@ -77,7 +80,7 @@ def build_world(cfg: WorldConfig) -> World:
     if cfg.scene not in SCENE_NAMES:
         raise ValueError(f"unknown scene {cfg.scene!r}")
     spec = vary(objects.get(cfg.object), cfg.variation, cfg.seed)
-    params = PhysicsParams(gel_k_n=cfg.gel_k_n, substep_s=cfg.substep_ms / 1000.0)
+    params = PhysicsParams(gel_k_n=cfg.gel_k_n, substep_s=cfg.substep_ms / 1000.0, obstacle=cfg.obstacle)
     return World(spec, make_scene(cfg.scene, cfg.table_z_m), params)
 
 
@@ -149,12 +152,12 @@ class WorldService(Service):
         else:
             self._update_accel(rec.msg)
             fingers = self.fingers(rec.msg, self.clock.age_s(rec.recv_wall))
-            if self.flags:  # coming back from a gap: no jump of the fingers counts as motion
+            if any(f.startswith("robot_state:") for f in self.flags):  # back from a gap: the jump is no motion
                 self.world.resync(fingers)
             self.world.step(fingers, dt_s)
             self.steps += 1
             stepped = True
-            self.flags = []
+            self.flags = ["obstacle:touching"] if self.world.hitting_obstacle else []
         self.publish()
         return stepped
 
@@ -172,7 +175,8 @@ class WorldService(Service):
     def health_extra(self):
         e = self.world.events
         c = {"steps": self.steps, "stale_cycles": self.stale_cycles, "grasps": e.grasps, "slip_onsets": e.slip_onsets,
-             "drops": e.drops, "releases": e.releases, "detached": e.detached, "damage": e.damage}
+             "drops": e.drops, "releases": e.releases, "detached": e.detached, "damage": e.damage,
+             "obstacle_hits": e.obstacle_hits}
         return c, {}
 
 
