@@ -99,3 +99,13 @@ def test_health_command_sees_live_services(router, make_settings):
         svc.stop()
     gone = subprocess.run(base + ["haptics"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert gone.returncode == 1  # its token went away with the service
+
+
+def test_health_router_check(router):
+    base = [sys.executable, "-m", "services.cli", "health", "--router", "--timeout", "1"]
+    up = subprocess.run(base + ["--set", f'zenoh.connect=["{router}"]'], cwd=ROOT, capture_output=True, text=True,
+                        timeout=60)
+    assert up.returncode == 0 and up.stdout.startswith("routers: ") and "none" not in up.stdout
+    down = subprocess.run(base + ["--set", f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]'], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert down.returncode == 1 and "cannot reach a router" in down.stderr

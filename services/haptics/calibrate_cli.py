@@ -17,7 +17,7 @@ from schemas import keys
 from schemas.codec import DecodeError, decode
 from schemas.messages import CalibrationRequest, CalibrationStatus, Header
 from services.runtime.config import ConfigError, ServiceSettings, describe, load_settings
-from services.runtime.service import open_session
+from services.runtime.service import open_tool_session
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,7 +62,12 @@ def main(argv: list[str] | None = None) -> int:
             last[:] = [st]
 
     tty = sys.stderr.isatty()
-    with open_session(settings.zenoh) as session:
+    try:
+        session = open_tool_session(settings.zenoh, min(args.timeout, 5.0))
+    except Exception as exc:  # zenoh's ZError when no router answers
+        print(f"t2h calibrate: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
+        return 1
+    with session:
         sub = session.declare_subscriber(keys.calibration_status(settings.robot), on_status)
         replies = session.get(keys.calibrate(settings.robot), payload=req.encode(), timeout=args.timeout)
         result: CalibrationStatus | None = None

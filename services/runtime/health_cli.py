@@ -17,7 +17,7 @@ from schemas import keys
 from schemas.codec import DecodeError, decode
 from schemas.messages import Health
 from services.runtime.config import ConfigError, ServiceSettings, describe, load_settings
-from services.runtime.service import open_session
+from services.runtime.service import open_tool_session
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="TOML configuration file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--timeout", type=float, default=3.0, help="liveliness query timeout [s]")
+    p.add_argument("--router", action="store_true", help="only check that a Zenoh router is reachable")
     p.add_argument("--watch", type=float, default=0.0, metavar="S", help="also print health messages for S seconds")
     return p
 
@@ -41,7 +42,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     prefix = f"t2h/{settings.robot}/alive/"
     alive: dict[str, list[str]] = {}
-    with open_session(settings.zenoh) as session:
+    try:
+        session = open_tool_session(settings.zenoh, args.timeout)
+    except Exception as exc:  # zenoh raises ZError (not exported as a stable type) when no router answers
+        print(f"t2h health: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
+        return 1
+    with session:
+        if args.router:
+            routers = list(session.info.routers_zid())
+            print(f"routers: {', '.join(str(z) for z in routers) or 'none'}")
+            return 0 if routers else 1
         for reply in session.liveliness().get(f"{prefix}**", timeout=args.timeout):
             if reply.ok is None:
                 continue

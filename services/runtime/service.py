@@ -57,6 +57,14 @@ def open_session(zc: ZenohConfig) -> zenoh.Session:
     return zenoh.open(zenoh_config(zc))
 
 
+def open_tool_session(zc: ZenohConfig, timeout_s: float) -> zenoh.Session:
+    """A session for a one-shot command (``t2h calibrate``, ``t2h health``): unlike a service, it
+    fails after ``timeout_s`` when no router answers instead of waiting for one forever."""
+    opts = {"connect/timeout_ms": str(max(1, int(timeout_s * 1000))), "connect/exit_on_failure": "true"}
+    opts.update(zc.options)
+    return zenoh.open(zenoh_config(zc.model_copy(update={"options": opts})))
+
+
 class Received(Generic[M]):
     """A decoded sample: the message, its key, and the local ``time.monotonic()`` of arrival."""
 
