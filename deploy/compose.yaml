@@ -27,7 +27,7 @@ services:
     depends_on: {}
     healthcheck:
       # the router has no liveliness token of its own: a client session that opens proves it is up
-      test: ["CMD", "t2h", "health", "--set", 'zenoh.connect=["tcp/127.0.0.1:7447"]', "--timeout", "1"]
+      test: ["CMD", "t2h", "health", "--router", "--set", 'zenoh.connect=["tcp/127.0.0.1:7447"]', "--timeout", "1"]
       interval: 5s
       timeout: 5s
       retries: 10
