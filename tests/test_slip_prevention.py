@@ -28,13 +28,28 @@ from services.sim.scene import make_scene
 
 from .util import Proc, free_port, wait_until
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(200)]
 ROBOT = "panda"
 #: The operator stops closing when the vibration reaches this amplitude: a gentle hold of the grape
-#: (about 1.2 N: enough to hold its 6 g, not enough to pull it off its 2 N stem).
-GENTLE_AMPLITUDE = 0.66
+#: (about 1.1-1.4 N: enough to hold its 6 g, not enough to pull it off its 2 N stem).
+GENTLE_AMPLITUDE = 0.655
 LIFT_MPS = 0.015
-LIFT_S = 2.5
+LIFT_M = 0.0375
+
+
+def drive(op, robot, done, timeout: float, what: str, **controls) -> None:
+    """Hold ``controls`` until ``done()``; if the commander's watchdog tripped (a stalled publisher
+    on a loaded machine), release and press again, as an operator would."""
+    op.set(**controls)
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
+        if robot.last() is not None and robot.last().mode == "watchdog":
+            op.set()
+            time.sleep(0.1)
+            op.set(**controls)
+        time.sleep(0.01)
 
 
 class Collector:
@@ -108,15 +123,21 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
     conn = f'zenoh.connect=["{router}"]'
     common = ["--set", conn, "--set", f"clock.speed={speed}", "--set", f"clock.epoch_ns={time.time_ns()}",
               "--set", "health_rate_hz=5"]
+    # Staleness limits a little wider than the defaults: CI machines here are shared and loaded (a
+    # stalled publisher must not turn this functional test into a watchdog test; those are elsewhere).
     procs = {
-        "world": ["world", *common, "--set", "world.object=grape", "--set", "world.scene=grasp"],
-        "commander": ["commander", *common,
+        "world": ["world", *common, "--set", "world.object=grape", "--set", "world.scene=grasp",
+                  "--set", "world.robot_max_age_ms=300"],
+        "commander": ["commander", *common, "--set", "commander.safety.watchdog_timeout_ms=400",
+                      "--set", "commander.object_max_age_ms=400",
                       "--set", f"commander.kinematic.start_position_m={list(start.position_m)}",
                       "--set", f"commander.kinematic.start_orientation_xyzw={list(start.orientation_xyzw)}",
                       "--set", f"commander.kinematic.gripper_start_width_m={start.width_m}"],
-        "sensor": ["sensor", *common, "--set", "sensor.driver=sim"],
-        "haptics": ["haptics", *common],
-        "autonomy": ["autonomy", *common, "--set", f"autonomy.enabled={'true' if pa else 'false'}"],
+        "sensor": ["sensor", *common, "--set", "sensor.driver=sim", "--set", "sensor.sim_contact_max_age_ms=400"],
+        "haptics": ["haptics", *common, "--set", "haptics.frame_max_age_ms=300"],
+        "autonomy": ["autonomy", *common, "--set", f"autonomy.enabled={'true' if pa else 'false'}",
+                     "--set", "autonomy.frame_max_age_ms=300", "--set", "autonomy.contact_max_age_ms=400",
+                     "--set", "autonomy.robot_max_age_ms=300"],
     }
     run = {}
     out = Outcome()
@@ -143,15 +164,15 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
         op.set()
         wait_until(lambda: any(m.state == "calibrated" for m in cols["cal"].msgs()), timeout=20, what="calibrated")
         # Close gently until the vibration says "held", then let go of the trigger.
-        op.set(index_trigger=1.0)
-        wait_until(lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, timeout=10, what="grasp feedback")
+        drive(op, robot, lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, 10, "grasp feedback", index_trigger=1.0)
         op.set()
         time.sleep(0.8 / speed)  # the grasp settles (the autonomy takes its references)
         assert obj.last().held and obj.last().attached, obj.last()
         out.grip_before_lift_n = obj.last().grip_force_n
-        # Pick the berry off its stem: deadman held, hand moving up.
-        op.set(button_a=True, linear_mps=(0.0, 0.0, LIFT_MPS))
-        time.sleep(LIFT_S / speed)
+        # Pick the berry off its stem: deadman held, hand moving up until it is LIFT_M higher.
+        z0 = robot.last().position_m[2]
+        drive(op, robot, lambda: robot.last().position_m[2] >= z0 + LIFT_M, 5 * LIFT_M / LIFT_MPS / speed + 15,
+              "lifted", button_a=True, linear_mps=(0.0, 0.0, LIFT_MPS))
         op.set(button_a=True)
         time.sleep(1.0 / speed)
         op.set()

@@ -330,3 +330,15 @@ def test_going_over_the_obstacle_touches_nothing():
     rig.move((0.0, 0.0, 0.22))  # above the bottle (19 cm) with the plum below the fingers
     rig.move((0.0, rig.scene.bowl.center_xy[1] - rig.pos[1], 0.0))
     assert rig.world.events.obstacle_hits == 0 and rig.world.status().held
+
+
+def test_a_jump_of_the_fingers_is_no_shortcut_past_the_stem():
+    """Fingers reported 1 cm higher at once (a gap in the robot state): a gentle grip cannot carry
+    the grape past its stem's travel in one go: it slips instead of coming off."""
+    rig = Rig("grape")
+    rig.set_width_for(1.3)
+    rig.world.resync(Fingers(tuple(rig.pos), rig.q, width_m=rig.width))
+    rig.pos[2] += 0.01
+    rig.world.resync(Fingers(tuple(rig.pos), rig.q, width_m=rig.width))
+    st = rig.step()
+    assert st.attached and (st.slipping or st.dropped)

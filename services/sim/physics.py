@@ -431,48 +431,55 @@ class World:
         if self.slip_m > self.spec.slip_limit_m or outside:
             self._release(opened=opening)
 
+    def _load(self, pos: Vec3, vel: Vec3, a_f: Vec3, n: Vec3) -> tuple[float, Vec3, Vec3]:
+        """(|tangential friction needed|, that friction, the external force) with the object at ``pos``."""
+        f_ext = self._external(pos, vel)
+        req = _sub(_mul(a_f, self.spec.mass_kg), f_ext)
+        req_t = _sub(req, _mul(n, _dot(req, n)))
+        return _norm(req_t), req_t, f_ext
+
+    def _stick_to(self, p_f: Vec3, v_f: Vec3, a_f: Vec3, q: Quat, n: Vec3, cap: float) -> bool:
+        """Move with the fingers for this sub-step if the friction can carry the object *there*."""
+        cand = _add(p_f, rotate(q, self.offset))
+        need, _, _ = self._load(cand, v_f, a_f, n)
+        if need > cap:
+            return False
+        self.sticking = True
+        self.pos, self.vel = cand, v_f
+        return True
+
     def _substep_held(self, p_f: Vec3, v_f: Vec3, a_f: Vec3, q: Quat, h: float) -> None:
-        s = self.spec
-        m = s.mass_kg
+        m = self.spec.mass_kg
         n = rotate(q, (0.0, 1.0, 0.0))
         cap = self.capacity_n
-        f_ext = self._external(self.pos, self.vel)
-        req = _sub(_mul(a_f, m), f_ext)
-        req_t = _sub(req, _mul(n, _dot(req, n)))
-        need = _norm(req_t)
         if self.sticking:
-            if need <= cap:
-                self.pos = _add(p_f, rotate(q, self.offset))
-                self.vel = v_f
+            if self._stick_to(p_f, v_f, a_f, q, n, cap):
                 self._ground_clamp()
                 self._detach_check()
                 return
             self.sticking = False
             self.events.slip_onsets += 1
+        need, req_t, f_ext = self._load(self.pos, self.vel, a_f, n)
         v_rel = _sub(self.vel, v_f)
         v_rel = _sub(v_rel, _mul(n, _dot(v_rel, n)))
         speed = _norm(v_rel)
         if speed > self.p.stick_speed_mps:
             f_fr = _mul(v_rel, -cap / speed)
         else:
-            if need <= cap:  # relative motion has stopped and the fingers can carry it again
-                self.sticking = True
-                self.pos = _add(p_f, rotate(q, self.offset))
-                self.vel = v_f
+            # Relative motion has stopped: stick again if the fingers can carry it.
+            if need <= cap and self._stick_to(p_f, v_f, a_f, q, n, cap):
                 self._ground_clamp()
                 self._detach_check()
                 return
-            f_fr = _mul(req_t, cap / need)
+            f_fr = _mul(req_t, cap / need) if need > 0 else (0.0, 0.0, 0.0)
         acc = _mul(_add(f_ext, f_fr), 1.0 / m)
         acc = _add(_sub(acc, _mul(n, _dot(acc, n))), _mul(n, _dot(a_f, n)))  # held along the closing axis
         v_new = _add(self.vel, _mul(acc, h))
         v_rel_new = _sub(v_new, v_f)
         v_rel_new = _sub(v_rel_new, _mul(n, _dot(v_rel_new, n)))
-        if speed > self.p.stick_speed_mps and _dot(v_rel_new, v_rel) <= 0 and need <= cap:
-            # Kinetic friction brought the relative motion to rest within this sub-step: stick.
-            self.sticking = True
-            self.vel = v_f
-            self.pos = _add(p_f, rotate(q, self.offset))
+        if speed > self.p.stick_speed_mps and _dot(v_rel_new, v_rel) <= 0 and need <= cap \
+                and self._stick_to(p_f, v_f, a_f, q, n, cap):
+            pass  # kinetic friction brought the relative motion to rest within this sub-step: stuck
         else:
             self.vel = v_new
             self.pos = _add(self.pos, _mul(v_new, h))

@@ -52,9 +52,10 @@ class WorldConfig(Frozen):
     rate_hz: float = Field(100.0, gt=0, le=1000, description="physics and publication rate [Hz]")
     sensors: list[str] = Field(default_factory=lambda: ["left", "right"],
                                description="sim sensors fed: the first is the left finger, the second the right")
-    robot_max_age_ms: float = Field(100.0, gt=0, description="robot state older than this is stale: physics frozen [ms]")
+    robot_max_age_ms: float = Field(
+        200.0, gt=0, description="robot state older than this is stale: physics frozen [ms] (20 states at 100 Hz)")
     max_extrapolation_ms: float = Field(
-        50.0, ge=0, description="extrapolate the fingers with the reported twist at most this long [ms]")
+        100.0, ge=0, description="extrapolate the fingers with the reported twist at most this long [ms]")
     max_accel_mps2: float = Field(50.0, gt=0, description="clamp of the estimated finger acceleration [m/s^2]")
     table_z_m: float = Field(0.0, description="height of the table top in the robot base frame [m]")
     gel_k_n: float = Field(4.0, gt=0, description="gel force at 1 mm indentation by a 10 mm sphere [N]")
