@@ -255,7 +255,7 @@ class Recorder:
             return
         with self.lock:
             self.f = m.amplitude
-            if self.keep_trace:
+            if self.keep_trace and self.t_first_ctl is not None:
                 self.trace.append((m.header.stamp_ns, m.amplitude))
 
     def close(self):

@@ -120,22 +120,22 @@ PROFILES: dict[str, OperatorProfile] = {
     p.name: p
     for p in (
         # An author of the paper: quick, steady, pre-closes while approaching, a moderate squeeze.
-        OperatorProfile("experienced", True, reaction_s=0.25, reaction_sd_s=0.04, hand_gain_per_s=1.6,
-                        hand_speed_mps=0.085, hand_speed_sd=0.08, tremor_mps=0.003, target_f=0.55, target_f_sd=0.03,
+        OperatorProfile("experienced", True, reaction_s=0.25, reaction_sd_s=0.04, hand_gain_per_s=1.3,
+                        hand_speed_mps=0.065, hand_speed_sd=0.08, tremor_mps=0.003, target_f=0.55, target_f_sd=0.03,
                         slip_drop=0.25, regrip_extra_f=0.03, regrip_s=0.3, extra_squeeze_s=0.15, see_slide_m=0.006, preclose=True, preclose_margin_m=0.008, settle_s=0.6,
-                        settle_sd_s=0.15, position_tol_m=0.006, pull_speed_mps=0.02, hesitation_s=0.4,
+                        settle_sd_s=0.15, position_tol_m=0.006, pull_speed_mps=0.02, hesitation_s=0.8,
                         description="familiar with T2H (an author): quick, steady, moderate squeeze"),
         # Non-experienced user 1 (the paper: PA off): slower, shakier, squeezes harder, notices slips late.
-        OperatorProfile("novice_1", False, reaction_s=0.45, reaction_sd_s=0.08, hand_gain_per_s=1.0,
-                        hand_speed_mps=0.055, hand_speed_sd=0.15, tremor_mps=0.006, target_f=0.65, target_f_sd=0.05,
+        OperatorProfile("novice_1", False, reaction_s=0.45, reaction_sd_s=0.08, hand_gain_per_s=0.9,
+                        hand_speed_mps=0.045, hand_speed_sd=0.15, tremor_mps=0.006, target_f=0.65, target_f_sd=0.05,
                         slip_drop=0.35, regrip_extra_f=0.04, regrip_s=0.5, extra_squeeze_s=0.4, see_slide_m=0.01, preclose=False, preclose_margin_m=0.015, settle_s=1.2,
-                        settle_sd_s=0.4, position_tol_m=0.008, pull_speed_mps=0.03, hesitation_s=1.2,
+                        settle_sd_s=0.4, position_tol_m=0.008, pull_speed_mps=0.03, hesitation_s=1.6,
                         description="first time with T2H: slow, shaky, squeezes hard, notices slips late"),
         # Non-experienced user 2 (the paper: PA on): a little quicker than user 1, pre-closes partly.
-        OperatorProfile("novice_2", False, reaction_s=0.40, reaction_sd_s=0.07, hand_gain_per_s=1.1,
-                        hand_speed_mps=0.06, hand_speed_sd=0.12, tremor_mps=0.005, target_f=0.62, target_f_sd=0.05,
+        OperatorProfile("novice_2", False, reaction_s=0.40, reaction_sd_s=0.07, hand_gain_per_s=1.0,
+                        hand_speed_mps=0.05, hand_speed_sd=0.12, tremor_mps=0.005, target_f=0.62, target_f_sd=0.05,
                         slip_drop=0.3, regrip_extra_f=0.04, regrip_s=0.45, extra_squeeze_s=0.3, see_slide_m=0.009, preclose=True, preclose_margin_m=0.02, settle_s=1.0,
-                        settle_sd_s=0.3, position_tol_m=0.008, pull_speed_mps=0.03, hesitation_s=1.0,
+                        settle_sd_s=0.3, position_tol_m=0.008, pull_speed_mps=0.03, hesitation_s=1.4,
                         description="first time with T2H: cautious, pre-closes with a wide margin"),
         # A third non-experienced style (not in the paper's protocol; selectable): light-handed and hesitant.
         OperatorProfile("novice_light", False, reaction_s=0.5, reaction_sd_s=0.1, hand_gain_per_s=0.9,
@@ -162,7 +162,7 @@ class TaskPlan:
     """Where the operator moves the gripper (TCP, base frame, m), derived from the scene."""
 
     approach_above_m: float = 0.07  # above the object's centre before descending
-    grasp_z_min_m: float = 0.025  # the TCP never goes lower (the commander's workspace floor is 0.02)
+    grasp_z_min_m: float = 0.005  # the TCP never goes lower (the experiment lowers the commander's workspace floor to the table)
     grasp_z_offset_m: float = 0.0  # TCP height relative to the object's centre when grasping
     carry_z_m: float = 0.11  # carry height (below the obstacle's top: they go around it)
     obstacle_clearance_m: float = 0.07  # from the obstacle's surface to the TCP when passing it
@@ -217,6 +217,11 @@ class Event:
     detail: str = ""
 
 
+#: The slowest deliberate hand motion near a goal [m/s] (above the commander's 5 mm/s deadband).
+MIN_DELIBERATE_MPS = 0.007
+#: How long a change of the vibration must last before a person takes it as real [s].
+FEEL_S = 0.25
+
 PHASES = ("wait", "calibrate", "approach", "descend", "close", "settle", "detach", "lift", "carry", "lower",
           "release", "retreat", "recover", "done", "failed")
 
@@ -263,6 +268,8 @@ class OperatorBrain:
         self.extra_squeeze_s = self.traits.extra_squeeze_s
         self._reached_t: float | None = None  # when the vibration reached the target in this closing
         self._regrip_from_f = 0.0
+        self._low_since: float | None = None
+        self._drop_since: float | None = None
         self._last_perceived: Observation | None = None
         self.result = "running"
 
@@ -289,6 +296,7 @@ class OperatorBrain:
 
     def _start_close(self, t: float, regrip: bool, f_now: float = 0.0) -> None:
         self._close_hist.clear()
+        self._low_since = self._drop_since = None
         self._reached_t = None
         self._regrip_from_f = f_now
         if not regrip:
@@ -310,14 +318,23 @@ class OperatorBrain:
         n = float(np.max(np.abs(v)))
         if n > vmax:
             v *= vmax / n  # a person slows down along the whole motion, not per axis
+        # Close to the goal a person still moves deliberately (faster than the commander's 5 mm/s
+        # deadband) until they are there, rather than creeping.
+        push = np.abs(err) > 0.5 * self._tol()
+        slow = np.abs(v) < MIN_DELIBERATE_MPS
+        v = np.where(push & slow, np.sign(err) * MIN_DELIBERATE_MPS, v)
         # Tremor: smoothed (first-order) noise, ~0.3 s correlation.
         a = math.exp(-dt / 0.3) if dt > 0 else 1.0
         self._tremor = a * self._tremor + math.sqrt(max(0.0, 1 - a * a)) * self.rng.normal(0.0, p.tremor_mps, 3)
         v = v + self._tremor
         return (float(v[0]), float(v[1]), float(v[2]))
 
+    def _tol(self) -> float:
+        """How precisely they place the fingers: finer for small objects."""
+        return min(self.profile.position_tol_m, 0.2 * self.spec.width_m)
+
     def _near(self, tcp: Vec3, target: Vec3, tol: float | None = None) -> bool:
-        tol = self.profile.position_tol_m if tol is None else tol
+        tol = self._tol() if tol is None else tol
         return float(np.max(np.abs(np.array(tcp) - np.array(target)))) <= tol
 
     def _object_follows(self, tcp: Vec3, obj: Vec3) -> bool:
@@ -377,6 +394,9 @@ class OperatorBrain:
         a = True  # deadman held whenever the hand moves the robot
         if self.t_start_motion is None:
             self.t_start_motion = t
+
+        if ph in ("approach", "lift", "lower") and since < 0.5 * tr.hesitation_s:
+            return Controls((0.0, 0.0, 0.0), a)  # looking where to go next
 
         if ph == "approach":
             target = (obj[0], obj[1], max(plan.grasp_z(obj[2]) + plan.approach_above_m, obj[2] + 0.05))
@@ -453,7 +473,11 @@ class OperatorBrain:
         # From here on the object is (supposed to be) in the fingers: watch the vibration and the object.
         if ph in ("detach", "lift", "carry", "lower"):
             self.f_peak = max(self.f_peak, f)
-            gone = f < 0.12 and self.f_hold > 0.2  # the vibration has stopped: nothing in the fingers
+            # A person integrates the vibration over a few hundred ms: a blip is not a change.
+            self._low_since = (self._low_since if self._low_since is not None else t) if f < 0.12 else None
+            self._drop_since = ((self._drop_since if self._drop_since is not None else t)
+                                if f < self.f_hold * (1.0 - self.profile.slip_drop) else None)
+            gone = self.f_hold > 0.2 and self._low_since is not None and t - self._low_since >= FEEL_S
             if gone or (self._object_dropped(tcp, obj) and not (
                     ph == "detach" and abs(obj[2] - (self.obj_start_z or obj[2])) < 0.005)):
                 if self._in_bowl(obj) and ph == "lower":
@@ -462,7 +486,7 @@ class OperatorBrain:
                     self.drops_seen += 1
                     self._go("recover", t, "felt it go" if gone else "saw it drop")
                 return Controls((0.0, 0.0, 0.0), a)
-            felt = self.f_hold > 0.2 and f < self.f_hold * (1.0 - self.profile.slip_drop)
+            felt = self.f_hold > 0.2 and self._drop_since is not None and t - self._drop_since >= 0.5 * FEEL_S
             seen = self._object_slides(tcp, obj)
             if felt or seen:
                 # It is slipping: stop and squeeze harder.

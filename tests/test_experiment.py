@@ -1,0 +1,108 @@
+"""`t2h experiment`: a short run of the Section V protocol as real processes over Zenoh.
+
+Two objects (the grape, which must be detached from its stem, and the plum), the experienced
+simulated operator once without and once with the partial autonomy each: router, sensor (sim),
+haptics, and per run autonomy, commander (kinematic), world and the operator, all separate
+``t2h`` processes on the shared fast clock. Checks the outputs: the Table I rows in CSV and JSON,
+the per-run records, the grape feedback figure, the simulation disclaimer, and that the values
+are sane (durations > 0, minimum openings within the hand's 0..8 cm, slip counts >= 0, the grape
+not dropped with PA on).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.sim.experiment import PAPER_TABLE, aggregate, build_protocol, format_table, RunResult
+
+from .util import ROOT
+
+
+def test_protocol_is_the_papers_90_runs_with_stable_seeds():
+    specs = build_protocol(["bottle", "cup", "aux", "box", "nut", "lime", "plum", "grape", "tomato"])
+    assert len(specs) == 90
+    cells = {}
+    for s in specs:
+        cells[(s.profile, s.pa)] = cells.get((s.profile, s.pa), 0) + 1
+    assert cells == {("experienced", False): 27, ("experienced", True): 27, ("novice_1", False): 18,
+                     ("novice_2", True): 18}
+    again = build_protocol(["grape"])
+    assert [s.seed for s in again] == [s.seed for s in specs if s.object == "grape"]
+    assert len({s.seed for s in specs}) == 90
+    quick = build_protocol(["grape", "plum"], quick=True)
+    assert [(s.object, s.profile, s.pa) for s in quick] == [
+        ("grape", "experienced", False), ("grape", "experienced", True),
+        ("plum", "experienced", False), ("plum", "experienced", True)]
+
+
+def test_aggregation_gives_mean_and_sample_std_and_the_papers_numbers():
+    specs = build_protocol(["plum"], runs=3)
+    results = []
+    for s, (d, w, n) in zip([s for s in specs if s.profile == "experienced" and s.pa],
+                            [(20.0, 0.044, 1), (22.0, 0.046, 2), (30.0, 0.045, 0)]):
+        r = RunResult(s, success=d < 30, duration_s=d, min_opening_m=w, slips=n, operator={"result": "placed"})
+        results.append(r)
+    rows = aggregate(results)
+    assert len(rows) == 1
+    row = rows[0]
+    assert row["runs"] == 3 and row["successful"] == 2  # the failed run is counted, not averaged
+    assert row["duration_s_mean"] == 21.0 and row["duration_s_std"] == pytest.approx(1.4, abs=0.05)
+    assert row["min_opening_cm_mean"] == 4.5
+    assert row["slips_mean"] == 1.5
+    assert row["paper_duration_s_mean"] == PAPER_TABLE["plum"]["experienced"]["on"]["duration_s"][0] == 27.7
+    text = format_table(rows)
+    assert "SIMULATION" in text and "NOT the paper's measurements" in text
+    assert "21.0 ± 1.4 (2/3)" in text and "27.7 ± 4.3" in text
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(240)
+def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
+    out = tmp_path / "exp"
+    r = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "--objects", "grape,plum", "--quick",
+                        "--speed", "4", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=230)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    assert "SIMULATION" in r.stdout and "NOT the paper's measurements" in r.stdout
+    assert "Grape (sim)" in r.stdout and "(paper)" in r.stdout
+    assert "[  4/4]" in r.stderr  # progress, one line per finished run
+
+    lines = (out / "table.csv").read_text().splitlines()
+    assert lines[0].startswith("# ") and "SIMULATION" in lines[0]
+    rows = list(csv.DictReader(lines[1:]))
+    assert {(x["object"], x["group"], x["pa"]) for x in rows} == {
+        ("grape", "experienced", "False"), ("grape", "experienced", "True"),
+        ("plum", "experienced", "False"), ("plum", "experienced", "True")}
+    for x in rows:
+        assert x["paper_duration_s_mean"] and x["paper_min_opening_cm_mean"]
+
+    table = json.loads((out / "table.json").read_text())
+    assert "NOT the paper's measurements" in table["note"]
+    assert table["meta"]["runs"] == 4
+
+    runs = json.loads((out / "runs.json").read_text())["runs"]
+    assert len(runs) == 4
+    done = [x for x in runs if x["success"]]
+    assert len(done) >= 3, [(x["object"], x["pa"], x["error"]) for x in runs]
+    for x in done:
+        assert x["duration_s"] > 0
+        assert 0.0 < x["min_opening_m"] < 0.08
+        assert x["slips"] >= 0 and x["drops"] >= 0
+        assert not x["damaged"]
+        assert set(x["exit_codes"]) == {"autonomy", "commander", "world", "operator"}
+        assert all(c == 0 for c in x["exit_codes"].values()), x["exit_codes"]
+    for x in runs:
+        if not x["pa"]:
+            assert x["slips"] == 0  # the autonomy is off: no slip events
+    grape_pa = next(x for x in runs if x["object"] == "grape" and x["pa"])
+    assert grape_pa["success"] and grape_pa["drops"] == 0, grape_pa
+    assert grape_pa["slips"] >= 1  # detaching it from its stem makes it slip: PA tightens
+
+    png = (out / "feedback_grape.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    traces = json.loads((out / "traces.json").read_text())
+    assert set(traces) == {"grape/off", "grape/on"}
+    assert max(traces["grape/on"]["f"]) > 0.3 and traces["grape/on"]["slip_events_s"]
