@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("services.demo", "run the whole simulated loop, print a summary and plot feedback"),
     "bench": ("bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),
     "health": ("services.runtime.health_cli", "which services are alive, and their health messages"),
+    "wan-proxy": ("services.runtime.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("schemas.keys_cli", "print the key-expression table"),
     "record": ("services.sensor.record", "record tactile frames from Zenoh into a folder for the replay driver"),
 }

@@ -1,0 +1,190 @@
+"""Remote teleoperation over a WAN, rehearsed on loopback.
+
+Two sites, each with its own ``t2h router``; the routers are linked with mutual TLS using
+deploy/zenoh-wan.json5 (certificates made here with openssl) through ``t2h wan-proxy`` adding a
+one-way delay with jitter. The robot site runs the commander (kinematic); the operator site plays
+the Quest bridge (controller state out) and watches the robot state. Checked: commands cross the
+link and move the arm; robot state comes back one delay later; cutting the link stops the arm by
+the commander's watchdog; the routers reconnect when the link is restored.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from schemas import keys
+from schemas.codec import decode
+from schemas.messages import ControllerState, Header, RobotState
+from services.runtime.config import ZenohConfig
+from services.runtime.service import open_session
+from services.runtime.wanproxy import WanProxy
+
+from .util import ROOT, Proc, free_port, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+DELAY_MS, JITTER_MS = 40.0, 10.0
+WATCHDOG_MS = 300
+
+
+def make_certs(d: Path) -> None:
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
+
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    run("req", "-x509", *ec, "-days", "2", "-subj", "/CN=t2h-test-ca", "-keyout", "ca-key.pem", "-out", "ca.pem")
+    run("req", *ec, "-subj", "/CN=t2h-router", "-keyout", "router-key.pem", "-out", "router.csr")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth,clientAuth\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
+        "-days", "2", "-out", "router.pem", "-extfile", "ext.cnf")
+
+
+class Watch:
+    def __init__(self, session, robot="panda"):
+        self.states: list[tuple[int, RobotState]] = []
+        self.sub = session.declare_subscriber(keys.robot_state(robot), self._on)
+
+    def _on(self, sample):
+        self.states.append((time.time_ns(), decode(sample.payload.to_bytes(), RobotState)))
+
+    def last(self) -> RobotState | None:
+        return self.states[-1][1] if self.states else None
+
+
+class Operator:
+    """Publishes the right hand's controller state at 72 Hz, like the bridge does."""
+
+    def __init__(self, session, robot="panda"):
+        self.pub = session.declare_publisher(keys.controller_state(robot, "right"), **keys.CONTROL.publisher_kwargs())
+        self.a, self.lin = False, (0.0, 0.0, 0.0)
+        self.stop = threading.Event()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self):
+        seq = 0
+        while not self.stop.wait(1 / 72):
+            msg = ControllerState(header=Header(seq=seq, stamp_ns=time.time_ns(), source="wan_test"), hand="right",
+                                  linear_mps=self.lin, button_a=self.a)
+            self.pub.put(msg.encode())
+            seq += 1
+
+    def close(self):
+        self.stop.set()
+        self.t.join(2)
+        self.pub.undeclare()
+
+
+def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
+    certs = tmp_path / "certs"
+    certs.mkdir()
+    make_certs(certs)
+    wan_cfg = tmp_path / "zenoh-wan.json5"
+    wan_cfg.write_text((ROOT / "deploy" / "zenoh-wan.json5").read_text().replace("/etc/t2h/certs", str(certs)))
+    robot_tcp, robot_tls, op_tcp = free_port(), free_port(), free_port()
+    procs: list[Proc] = []
+    sessions = []
+    proxy = op = None
+    try:
+        procs.append(Proc(["router", "--set", f'router.listen=["tcp/127.0.0.1:{robot_tcp}","tls/127.0.0.1:{robot_tls}"]',
+                           "--set", f'router.config_file="{wan_cfg}"'], log_path=tmp_path / "robot-router.log"))
+        proxy = WanProxy(("127.0.0.1", 0), ("127.0.0.1", robot_tls), DELAY_MS, JITTER_MS, seed=1).start()
+        procs.append(Proc(["router", "--set", f'router.listen=["tcp/127.0.0.1:{op_tcp}"]',
+                           "--set", f'router.connect=["tls/localhost:{proxy.address[1]}"]',
+                           "--set", f'router.config_file="{wan_cfg}"'], log_path=tmp_path / "operator-router.log"))
+        # Over a WAN the watchdog must exceed the worst one-way delay plus jitter (docs/deployment.md);
+        # 300 ms also keeps a loaded CI machine's scheduling hiccups from tripping it.
+        procs.append(Proc(["commander", "--set", f'zenoh.connect=["tcp/127.0.0.1:{robot_tcp}"]',
+                           "--set", f"commander.safety.watchdog_timeout_ms={WATCHDOG_MS}"],
+                          log_path=tmp_path / "commander.log"))
+        robot_side = open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{robot_tcp}"]))
+        operator_side = open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{op_tcp}"]))
+        sessions += [robot_side, operator_side]
+        at_robot, at_operator = Watch(robot_side), Watch(operator_side)
+        # robot state crosses the TLS link through the proxy
+        wait_until(lambda: at_operator.states, timeout=40, what="robot state at the operator site")
+        assert proxy.counters["connections"] >= 1 and proxy.counters["bytes"] > 0
+        time.sleep(1.0)
+        lat_ms = sorted((rx - st.header.stamp_ns) / 1e6 for rx, st in at_operator.states[-50:])
+        assert lat_ms[len(lat_ms) // 2] >= DELAY_MS  # one link delay at least
+        assert lat_ms[len(lat_ms) // 2] < DELAY_MS + JITTER_MS + 150
+        # the operator drives the arm from across the link
+        op = Operator(operator_side)
+        wait_until(lambda: at_robot.last().last_command_age_ms is not None and at_robot.last().last_command_age_ms < 100,
+                   timeout=20, what="controller state reaching the commander")  # A released first (mapping rule)
+        x0 = at_robot.last().position_m[0]
+        op.a, op.lin = True, (0.05, 0.0, 0.0)
+        wait_until(lambda: at_robot.last().position_m[0] > x0 + 0.01, timeout=20,
+                   what=f"arm moving along +x (last state: {at_robot.last()})")
+        assert at_robot.last().mode == "teleop"
+        # link outage while the deadman is held: the commander's watchdog stops the arm
+        proxy.cut()
+        t_cut = time.monotonic()
+        wait_until(lambda: at_robot.last().mode == "watchdog", timeout=10, what="watchdog after the cut")
+        stopped_after = time.monotonic() - t_cut
+        wait_until(lambda: all(abs(v) < 1e-9 for v in at_robot.last().linear_mps), timeout=5, what="zero twist")
+        assert stopped_after < WATCHDOG_MS / 1000 + 1.0  # watchdog + deceleration, on a loaded machine
+        x_stop = at_robot.last().position_m[0]
+        time.sleep(0.5)
+        assert abs(at_robot.last().position_m[0] - x_stop) < 1e-6  # stays stopped
+        # the link comes back: routers reconnect and teleoperation resumes
+        proxy.restore()
+        n = len(at_operator.states)
+        wait_until(lambda: len(at_operator.states) > n + 10, timeout=40, what="robot state across the restored link")
+        op.a = False  # after a watchdog stop the deadman must be pressed again (mapping rule)
+        wait_until(lambda: at_robot.last().last_command_age_ms is not None and at_robot.last().last_command_age_ms < 100,
+                   timeout=20, what="controller state reaching the commander again")
+        time.sleep(0.3)
+        op.a = True
+        wait_until(lambda: at_robot.last().mode == "teleop", timeout=20, what="teleop after the link is restored")
+        wait_until(lambda: at_robot.last().position_m[0] > x_stop + 0.005, timeout=20, what="arm moving again")
+        assert all(p.alive() for p in procs)
+    finally:
+        if op is not None:
+            op.close()
+        for s in sessions:
+            s.close()
+        codes = [p.stop() for p in reversed(procs)]
+        if proxy is not None:
+            proxy.stop()
+    assert codes[0] == 0  # commander exited cleanly on SIGTERM
+
+
+def test_wan_proxy_cli_delays_and_stops_on_sigterm(tmp_path):
+    import socket
+    echo = socket.create_server(("127.0.0.1", 0))
+    port = echo.getsockname()[1]
+
+    def serve():
+        conn, _ = echo.accept()
+        with conn:
+            while data := conn.recv(1024):
+                conn.sendall(data)
+
+    threading.Thread(target=serve, daemon=True).start()
+    listen = free_port()
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", "wan-proxy", "--listen", f"127.0.0.1:{listen}",
+                          "--target", f"127.0.0.1:{port}", "--delay-ms", "50"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: "wan-proxy listening on" in p.stdout.readline(), timeout=20, what="the proxy's ready line")
+        with socket.create_connection(("127.0.0.1", listen), timeout=5) as c:
+            t0 = time.monotonic()
+            c.sendall(b"ping")
+            assert c.recv(16) == b"ping"
+            rtt = time.monotonic() - t0
+        assert rtt >= 0.1  # 50 ms each way
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(10) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
+        p.stdout.close()
+        echo.close()
