@@ -15,7 +15,7 @@ import pytest
 
 from schemas import keys
 from schemas.codec import decode
-from schemas.messages import ControllerState, HapticFeedback, Header
+from schemas.messages import ControllerState, HapticFeedback, Header, Health
 from services.runtime.config import ZenohConfig
 from services.runtime.service import open_session
 
@@ -25,6 +25,7 @@ from .util import Proc, free_port, wait_until
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
 WAIT = 20.0  # generous waits for a loaded machine; behaviour is asserted separately
+STARTUP = 60.0  # a process start (imports, Zenoh session) on a starved machine
 F32 = 1e-6   # the apps carry float32
 
 
@@ -130,7 +131,7 @@ class Bridge:
                 return QuestClient("127.0.0.1", self.port, **kw).connect()
             except (ConnectionRefusedError, ConnectionResetError):
                 return None
-        c = wait_until(attempt, WAIT, interval=0.05, what="the bridge's TCP port")
+        c = wait_until(attempt, STARTUP, interval=0.05, what="the bridge's TCP port")
         self.clients.append(c)
         return c
 
@@ -183,28 +184,32 @@ def amps(client: QuestClient, hand: str, since: float = 0.0) -> list[float]:
 # ------------------------------------------------------------------------------------------------
 
 
-def test_controller_state_per_hand_with_the_axis_map_at_the_apps_rate(bridges, states):
-    b = bridges()
+def test_controller_state_per_hand_with_the_axis_map_at_the_apps_rate(bridges, states, zsession):
+    health = []
+    hsub = zsession.declare_subscriber(keys.health(ROBOT, "quest_bridge", "quest_bridge"),
+                                       lambda s: health.append(decode(s.payload.to_bytes(), Health)))
+    b = bridges("health_rate_hz=10")
     c = b.client()
     c.set_inputs("right", lower=True, upper=False, stick=(0.5, -0.25), index=0.75, middle=0.0)
     c.set_twist("right", (0.01, 0.02, 0.03), (0.1, 0.2, 0.3))
     c.set_inputs("left", lower=False, upper=True, stick=(0.0, 1.0), index=0.0, middle=0.5)
     c.set_twist("left", (-0.04, 0.0, 0.05), (0.0, -0.6, 0.0))
+    t0 = time.monotonic()
     c.start_stream(72.0)
-    # the first samples may race Zenoh's routing: measure on a window once data flows
-    wait_until(lambda: states["right"].items and states["left"].items, WAIT, what="controller state on both hands")
-    t0, ticks0 = time.monotonic(), c.ticks
-    wait_until(lambda: c.ticks - ticks0 >= 72, WAIT, what="one second of app samples")
+    wait_until(lambda: c.ticks >= 72, WAIT, what="one second of app samples")
     c.stop_stream()
-    ticks, t1 = c.ticks - ticks0, time.monotonic()
-    # one state per twist and per inputs message, per hand: the app's rate. CONTROL samples may be
-    # dropped under congestion (deliberately: a late command is worse than none), so allow a few.
-    expect = 2 * ticks
-    wait_until(lambda: len(states["right"].since(t0)) >= 0.9 * expect and len(states["left"].since(t0)) >= 0.9 * expect,
-               WAIT, what="the samples published")
-    right, left = states["right"].since(t0), states["left"].since(t0)
-    assert 0.9 * expect <= len(right) <= expect + 4
-    assert 0.9 * expect <= len(left) <= expect + 4
+    ticks, t1 = c.ticks, time.monotonic()
+    # one state per twist and per inputs message of each hand (poses are merged, not published):
+    # the bridge publishes exactly at the app's rate ...
+    wait_until(lambda: health and health[-1].counters.get("states_out") == 4 * ticks, WAIT,
+               what=f"states_out == {4 * ticks} in the bridge's health")
+    hsub.undeclare()
+    # ... and they arrive. CONTROL samples may be dropped by Zenoh under congestion (deliberately: a
+    # late command is worse than none) and the first ones may race the routing, so allow for loss here.
+    wait_until(lambda: len(states["right"].items) >= ticks and len(states["left"].items) >= ticks, WAIT,
+               what="states on both hands")
+    right, left = [m for _, m in states["right"].items], [m for _, m in states["left"].items]
+    assert len(right) <= 2 * ticks and len(left) <= 2 * ticks
     app_rate = ticks / (t1 - t0)
     r = right[-1]
     # authors' map: lin = (-x, -z, y), ang = (eul_y, -eul_z, -eul_x)
@@ -221,11 +226,13 @@ def test_controller_state_per_hand_with_the_axis_map_at_the_apps_rate(bridges, s
     assert (lft.button_a, lft.button_b, lft.grip_trigger) == (False, True, pytest.approx(0.5))
     # headers: per-hand sequence numbers, arrival stamps in order and close to now
     seqs = [m.header.seq for m in right]
-    assert all(b_ > a_ for a_, b_ in zip(seqs, seqs[1:])) and seqs[-1] - seqs[0] <= expect + 4
+    assert all(b_ > a_ for a_, b_ in zip(seqs, seqs[1:])) and seqs[-1] < 2 * ticks
     stamps = [m.header.stamp_ns for m in right]
     assert stamps == sorted(stamps) and abs(stamps[-1] - time.time_ns()) < 5e9
     assert right[0].header.source == "quest_bridge"
-    print(f"app {app_rate:.1f} Hz; published per hand {len(right) / (t1 - t0):.1f} Hz")
+    span = (stamps[-1] - stamps[0]) / 1e9
+    print(f"app {app_rate:.1f} Hz; received per hand {(len(right) - 1) / span:.1f} Hz "
+          f"({len(right)}/{2 * ticks} of the right hand's states)")
 
 
 def test_bad_samples_are_dropped_and_the_bridge_carries_on(bridges, states, tmp_path):

@@ -487,7 +487,7 @@ def test_client_stalling_mid_frame_is_closed(server, events, clients, caplog):
 
 def test_silent_connection_is_closed_but_keepalives_keep_it_open(clients, caplog):
     caplog.set_level(logging.WARNING, LOGGER)
-    server = make_server(idle_timeout_s=1.0)
+    server = make_server(idle_timeout_s=2.0)
     try:
         events = Events(server)
         alive = connect(server, clients, hands=("right",), keepalive_s=0.2)
@@ -496,10 +496,10 @@ def test_silent_connection_is_closed_but_keepalives_keep_it_open(clients, caplog
         assert closed_by_server(silent)
         waited = time.monotonic() - t0
         silent.close()
-        assert waited >= 0.9
+        assert waited >= 1.9
         wait_until(lambda: any("no keepalive" in r.getMessage() for r in caplog.records), WAIT, what="idle warning")
         assert server.counters.get("idle_closed") == 1
-        time.sleep(0.3)  # a little past the idle timeout of the app that connected first
+        time.sleep(0.3)  # a little past the idle timeout of the app that connected first (a negative check)
         assert not alive.closed
         assert len(events.of(Disconnected)) == 1
     finally:
@@ -558,7 +558,9 @@ def test_app_that_does_not_read_is_closed_at_the_send_bound(clients, caplog):
 
 def test_slow_consumer_pushes_back_instead_of_queueing(clients):
     """When the events are not drained the server stops reading; nothing is lost once drained."""
-    server = make_server(max_pending_events=200)
+    # a long frame timeout: the 520 kB burst is cut into arbitrary chunks, and on a loaded machine the
+    # sending thread may not run for a while with half a frame on the wire
+    server = make_server(max_pending_events=200, frame_timeout_s=30.0)
     try:
         c = connect(server, clients, hands=("right",), register=False)
         c.send_command("__publish", {"topic": "q2r_right_hand_inputs", "message_name": "quest2ros/OVR2ROSInputs"})
