@@ -488,3 +488,27 @@ def test_core_axis_maps_ownership_and_haptic_targets():
     assert core.stop_all() == []
     core.remove_client(2)
     assert core.owners == (1,)
+
+
+def test_liveliness_of_a_real_haptics_process(bridges, router, zsession, tmp_path):
+    """The real ``t2h haptics`` process: its token makes the bridge's haptics present; SIGKILL removes it."""
+    health = []
+    sub = zsession.declare_subscriber(keys.health(ROBOT, "quest_bridge", "quest_bridge"),
+                                      lambda s: health.append(decode(s.payload.to_bytes(), Health)))
+    try:
+        b = bridges("health_rate_hz=10")
+        b.client(hands=("right",))
+        wait_until(lambda: health and "haptics:absent" in health[-1].flags, STARTUP, what="haptics absent at first")
+        h = Proc(["haptics", "--set", f'zenoh.connect=["{router}"]'], log_path=tmp_path / "haptics.log")
+        try:
+            wait_until(lambda: health and "haptics:absent" not in health[-1].flags, STARTUP,
+                       what="the bridge sees the haptics service")
+            h.stop(signal.SIGKILL)  # no goodbye: the token must vanish with the process
+            t = time.monotonic()
+            wait_until(lambda: health and "haptics:absent" in health[-1].flags, WAIT, what="haptics gone")
+            print(f"SIGKILLed haptics seen gone by the bridge within {(time.monotonic() - t) * 1000:.0f} ms "
+                  "(health at 10 Hz)")
+        finally:
+            h.stop()
+    finally:
+        sub.undeclare()
