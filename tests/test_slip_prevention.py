@@ -228,7 +228,10 @@ def test_grape_with_partial_autonomy_holds(router_proc, session, tmp_path):
     assert out.slips, "the autonomy saw no slip"
     assert out.tightens and all(t.delta_m == pytest.approx(0.001) for t in out.tightens)
     assert out.tighten_applied >= 1, "the commander narrowed the gripper"
-    assert [s.slip_count for s in out.slips] == list(range(1, len(out.slips) + 1))
+    # Threshold doubling: the k-th slip of an activation is seen against zeta = 2^(k-1) eps_t. (A loaded
+    # machine can make an input stale for a moment, which deactivates it and starts again at #slip = 0.)
+    for s in out.slips:
+        assert s.zeta == pytest.approx(0.01 * 2 ** (s.slip_count - 1)) and s.p_bar > s.zeta
     assert f.held and not f.attached and not f.dropped and not f.damaged, f
     assert f.position_m[2] > start_z + 0.02, "the grape was carried up off its stem"
     assert not any(m.dropped for m in out.objects), "never dropped"

@@ -342,3 +342,11 @@ def test_a_jump_of_the_fingers_is_no_shortcut_past_the_stem():
     rig.world.resync(Fingers(tuple(rig.pos), rig.q, width_m=rig.width))
     st = rig.step()
     assert st.attached and (st.slipping or st.dropped)
+
+
+def test_fingers_closing_during_a_gap_still_grasp():
+    rig = Rig("grape")
+    assert rig.width > rig.spec.width_m
+    rig.width = rig.spec.width_m - 0.002  # closed onto it while the robot state was missing
+    rig.world.resync(Fingers(tuple(rig.pos), rig.q, width_m=rig.width))
+    assert rig.step().held

@@ -270,6 +270,8 @@ class World:
         self.in_bowl = self.resting and scene.bowl.contains(self.pos[0], self.pos[1])
         self.events = Events()
         self.hitting_obstacle = False
+        #: Were the fingers last seen wider than the object (None: not seen yet)? Kept across resync.
+        self._was_open: bool | None = None
         self._fingers: Fingers | None = None
         self.time_s = 0.0
 
@@ -324,7 +326,10 @@ class World:
 
     # ---- the step ------------------------------------------------------------------------------
     def resync(self, fingers: Fingers) -> None:
-        """Take ``fingers`` as the current gripper without motion (after a gap in the robot state)."""
+        """Take ``fingers`` as the current gripper without motion (after a gap in the robot state).
+
+        Whether the fingers were open around the object before the gap is kept: fingers that closed
+        onto it during the gap still grasp it."""
         self._fingers = fingers
 
     def step(self, fingers: Fingers, dt_s: float) -> None:
@@ -354,6 +359,7 @@ class World:
             # Sliding out while the fingers open is the operator letting go, not a drop.
             self._check_lost(opening=fingers.width_m > prev.width_m or fingers.width_speed_mps > 0)
         self._fingers = fingers
+        self._was_open = fingers.width_m >= self.spec.width_m
         self.time_s += dt_s
 
     def _update_contact(self, fingers: Fingers, prev: Fingers, q: Quat) -> None:
@@ -368,7 +374,7 @@ class World:
                        and abs(o[1]) <= max(fingers.width_m, s.width_m) / 2)
             # A grasp starts only as the fingers close past the object's width around it: fingers
             # already narrower than the object (e.g. right after it slid out) do not grasp it again.
-            closing_onto = prev.width_m >= s.width_m or self._fingers is None
+            closing_onto = self._was_open is not False
             if between and squeeze > 0 and closing_onto:
                 self.in_contact = True
                 self.sticking = True
