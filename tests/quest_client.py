@@ -41,6 +41,9 @@ PROTOCOL_VERSION = "v0.7.0"
 HANDS = ("left", "right")
 
 _U32 = struct.Struct("<I")
+#: Linux: kernel receive timestamps (struct timespec) on recvmsg; not exported by Python's socket module.
+SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@qq")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -117,11 +120,13 @@ class QuestClientError(AssertionError):
 @dataclass(frozen=True)
 class Haptic:
     """One haptic frame received from the server."""
-    t: float            # time.monotonic() at reception
+    t: float            # time.monotonic() at reception (when the client's reader thread got it)
     hand: str           # "left" / "right" (from the topic, or the paper app's handid)
     frequency: float
     amplitude: float
     topic: str
+    kernel_ns: int | None = None  # wall-clock ns the kernel received the bytes (SO_TIMESTAMPNS), if known:
+                                  # free of the client's own scheduling delays
 
 
 @dataclass
@@ -211,6 +216,10 @@ class QuestClient:
         with self._lock:
             self._rx.handshake = body
         self.sock.settimeout(None)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        except OSError:
+            pass  # not Linux: Haptic.kernel_ns stays None
         self.send_raw(KEEPALIVE)          # the app sends one on connect
         if self.register:
             self.send_registrations()
@@ -465,22 +474,58 @@ class QuestClient:
 
     def _reader(self) -> None:
         subscribed = {t for t, _ in self.subscriptions()}
+        buf = bytearray()
         try:
             while not self._stop.is_set():
                 try:
-                    dest, payload = self._read_frame_blocking()
-                except (EOFError, OSError):
+                    data, anc, _flags, _addr = self.sock.recvmsg(65536, 256)
+                except OSError:
                     return
-                except QuestClientError as exc:
-                    with self._lock:
-                        self._rx.errors.append(str(exc))
+                if not data:
                     return
                 now = time.monotonic()
-                self._handle(dest, payload, now, subscribed)
+                kernel_ns = None
+                for level, kind, cdata in anc:
+                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
+                        sec, nsec = _TIMESPEC.unpack_from(cdata)
+                        kernel_ns = sec * 1_000_000_000 + nsec
+                buf += data
+                while True:
+                    try:
+                        got = self._split_frame(buf)
+                    except QuestClientError as exc:
+                        self._error(str(exc))
+                        return
+                    if got is None:
+                        break
+                    self._handle(*got, now, subscribed, kernel_ns)
         finally:
             self._closed.set()
 
-    def _handle(self, dest: str, payload: bytes, now: float, subscribed: set[str]) -> None:
+    @staticmethod
+    def _split_frame(buf: bytearray) -> tuple[str, bytes] | None:
+        """Take one complete frame off the front of ``buf``; None if it is not all there yet."""
+        if len(buf) < 4:
+            return None
+        (n,) = _U32.unpack_from(buf)
+        if n > 1 << 16:
+            raise QuestClientError(f"destination length {n} is absurd")
+        if len(buf) < 8 + n:
+            return None
+        (m,) = _U32.unpack_from(buf, 4 + n)
+        if m > 1 << 24:
+            raise QuestClientError(f"payload length {m} is absurd")
+        if len(buf) < 8 + n + m:
+            return None
+        try:
+            dest = bytes(buf[4:4 + n]).decode("utf-8")
+        except UnicodeDecodeError:
+            raise QuestClientError("destination is not UTF-8") from None
+        payload = bytes(buf[8 + n:8 + n + m])
+        del buf[:8 + n + m]
+        return dest, payload
+
+    def _handle(self, dest: str, payload: bytes, now: float, subscribed: set[str], kernel_ns: int | None) -> None:
         if dest == "" and payload == b"":
             return  # a keepalive from the server, if it sends any
         if dest.startswith("__"):
@@ -510,7 +555,7 @@ class QuestClient:
             return
         with self._lock:
             if len(self._rx.haptics) < self.max_kept:
-                self._rx.haptics.append(Haptic(now, hand, f, a, dest))
+                self._rx.haptics.append(Haptic(now, hand, f, a, dest, kernel_ns))
 
     def _error(self, text: str) -> None:
         with self._lock:

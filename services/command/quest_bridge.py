@@ -42,7 +42,7 @@ from .bridge_core import (AUTHORS_ANGULAR, AUTHORS_LINEAR, HANDS, AxisMap, Bridg
 QUEST2ROS = "quest2ros"
 #: The refresh is scheduled this fraction of ``haptic_refresh_ms`` after the last send, so that
 #: scheduling and network jitter never stretch a gap past the configured bound.
-REFRESH_MARGIN = 0.9
+REFRESH_MARGIN = 0.8
 PAPER_APP = "paper_app"
 
 
