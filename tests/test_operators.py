@@ -61,7 +61,7 @@ class ToyWorld:
             self.tcp = self.tcp + v * dt
             self.tcp[2] = max(self.tcp[2], 0.02)
         if c.grip_trigger >= 0.5:
-            self.width = min(0.07, self.width + 0.01 * dt)
+            self.width = min(0.07, self.width + 0.01 * dt)  # the commander opens to 70 mm
         elif c.index_trigger >= 0.5:
             around_limit = self.spec.width_m - 0.008 if self.squeeze() > 0 else 0.0
             self.width = max(around_limit, self.width - 0.005 * dt)
@@ -243,3 +243,12 @@ def test_gives_up_after_the_time_limit():
     w.run(brain, limit_s=40.0)
     assert brain.finished and brain.result in ("timeout", "gave_up")
     assert brain.step(w.observe(), DT) == Controls()
+
+
+def test_letting_go_of_a_wide_object_waits_only_as_far_as_the_gripper_opens():
+    # The Tetra Pak box (53 mm) seen a little wider: size + margin is beyond the 70 mm 'open' stop.
+    w = ToyWorld("box", need_mm=0.5)
+    brain = OperatorBrain(get_profile("experienced"), "box", seed=0)
+    brain.est_width_m = 0.06
+    w.run(brain)
+    assert brain.result == "placed", brain.summary()

@@ -150,6 +150,7 @@ class RunResult:
     wall_s: float = 0.0
     speed: float = 1.0
     error: str = ""
+    retried: str = ""  # set if the run was repeated after a long-lived process died
 
     def row(self) -> dict:
         d = dataclasses.asdict(self.spec)
@@ -356,6 +357,7 @@ class Experiment:
         self.session = None
         self.rec: Recorder | None = None
         self.traces: dict[str, dict] = {}
+        self.infra_restarts = 0
 
     # ---- lifecycle ----------------------------------------------------------------------------
     def __enter__(self) -> "Experiment":
@@ -363,10 +365,7 @@ class Experiment:
             self.group.start("router", ["router", "--set", f'router.listen=["{self.endpoint}"]'])
             self.session = open_session(ZenohConfig(mode="client", connect=[self.endpoint]))
             self.rec = Recorder(self.session)
-            self.group.start("sensor", ["sensor", *_sets(COMMON_SETS["sensor"] + [f"sensor.fps={self.cfg.fps}",
-                                                                                 f"sensor.sim_seed={self.cfg.seed}"])])
-            self.group.start("haptics", ["haptics", *_sets(COMMON_SETS["haptics"])])
-            self._wait_feedback()
+            self._start_infra()
         except BaseException:
             self.close()
             raise
@@ -384,9 +383,30 @@ class Experiment:
             self.session = None
         return self.group.stop()
 
+    def _start_infra(self, suffix: str = "") -> None:
+        self.group.start(f"sensor{suffix}", ["sensor", *_sets(COMMON_SETS["sensor"] + [
+            f"sensor.fps={self.cfg.fps}", f"sensor.sim_seed={self.cfg.seed}"])])
+        self.group.start(f"haptics{suffix}", ["haptics", *_sets(COMMON_SETS["haptics"])])
+        self._wait_feedback()
+
+    def infra_ok(self) -> bool:
+        return all(c.alive() for c in self.group.children if c.name.split("_")[0] in ("router", "sensor", "haptics"))
+
+    def restart_infra(self) -> str:
+        """Restart a sensor / haptics process that died (its log is kept); returns what died."""
+        dead = [c for c in self.group.children if c.name.split("_")[0] in ("router", "sensor", "haptics")
+                and not c.alive()]
+        if any(c.name.startswith("router") for c in dead):
+            raise RuntimeError("the Zenoh router exited")
+        self.infra_restarts += 1
+        for c in [c for c in self.group.children if c.name.split("_")[0] in ("sensor", "haptics")]:
+            self._stop_run([c.name])
+        self._start_infra(f"_{self.infra_restarts}")
+        return ", ".join(f"{c.name} (code {c.proc.returncode})" for c in dead)
+
     def _check_alive(self, names: tuple[str, ...] = ("router", "sensor", "haptics")) -> None:
         for c in self.group.children:
-            if c.name in names and not c.alive():
+            if c.name.split("_")[0] in names and not c.alive():
                 raise RuntimeError(f"{c.name} exited early (code {c.proc.returncode}):\n{c.tail()}")
 
     def _wait_feedback(self, timeout_s: float = 60.0) -> None:
@@ -505,7 +525,7 @@ class Experiment:
             except Exception:
                 c.proc.kill()
                 c.proc.wait(5)
-            codes[c.name.split("_", 1)[1]] = c.proc.returncode
+            codes[c.name.split("_", 1)[1] if c.name.startswith("r") and "_" in c.name else c.name] = c.proc.returncode
             c.log_file.close()
         for c in self.group.children:
             if c.name not in names:
@@ -681,6 +701,14 @@ def run_protocol(specs: list[RunSpec], cfg: RunnerConfig, progress: Progress | N
             # one is kept only until a successful one replaces it).
             want = spec.object == trace_object and spec.profile == "experienced" and key not in traced
             r = ex.run(spec, keep_trace=want)
+            if not ex.infra_ok():
+                # A long-lived process died under this run (e.g. the sim sensor driver crashed):
+                # restart it and repeat the run, same seed; the retry is recorded.
+                what = ex.restart_infra()
+                print(f"t2h experiment: {what} died during {spec.label}; restarted, repeating the run",
+                      file=sys.stderr, flush=True)
+                r = ex.run(spec, keep_trace=want)
+                r.retried = what
             if want and r.success:
                 traced.add(key)
             results.append(r)
@@ -689,7 +717,8 @@ def run_protocol(specs: list[RunSpec], cfg: RunnerConfig, progress: Progress | N
         traces = ex.traces
     meta = {"speed": cfg.speed, "fps": cfg.fps, "seed": cfg.seed, "variation": cfg.variation,
             "runs": len(results), "successful": sum(r.success for r in results),
-            "wall_s": round(time.monotonic() - t0, 1), "max_run_s": cfg.max_run_s}
+            "wall_s": round(time.monotonic() - t0, 1), "max_run_s": cfg.max_run_s,
+            "infra_restarts": ex.infra_restarts}
     return results, traces, meta
 
 

@@ -219,6 +219,8 @@ class Event:
 
 #: The slowest deliberate hand motion near a goal [m/s] (above the commander's 5 mm/s deadband).
 MIN_DELIBERATE_MPS = 0.007
+#: The widest the operator waits for when opening (the commander's 'open' goes to 70 mm) [m].
+OPEN_LIMIT_M = 0.068
 #: How long a change of the vibration must last before a person takes it as real [s].
 FEEL_S = 0.25
 
@@ -328,6 +330,11 @@ class OperatorBrain:
         self._tremor = a * self._tremor + math.sqrt(max(0.0, 1 - a * a)) * self.rng.normal(0.0, p.tremor_mps, 3)
         v = v + self._tremor
         return (float(v[0]), float(v[1]), float(v[2]))
+
+    def _open_width(self, margin_m: float) -> float:
+        """How far they open to let go / to get around it: its size plus a margin, as far as the
+        gripper goes (its 'open' stops at 7 cm)."""
+        return min(self.est_width_m + margin_m, OPEN_LIMIT_M)
 
     def _tol(self) -> float:
         """How precisely they place the fingers: finer for small objects."""
@@ -541,7 +548,7 @@ class OperatorBrain:
             return Controls(v, a)
 
         if ph == "release":
-            if width < self.est_width_m + plan.release_margin_m:
+            if width < self._open_width(plan.release_margin_m):
                 return Controls((0.0, 0.0, 0.0), a, grip_trigger=1.0)
             if since > tr.hesitation_s * 0.5:
                 self._go("retreat", t)
@@ -567,7 +574,7 @@ class OperatorBrain:
                 self.result = "gave_up"
                 self._go("failed", t, f"{self.attempts} attempts")
                 return Controls()
-            open_enough = width >= self.est_width_m + 0.015
+            open_enough = width >= self._open_width(0.015)
             target = (tcp[0], tcp[1], max(tcp[2], plan.grasp_z(obj[2]) + 0.03))
             v = self._hand_towards(tcp, target, dt) if open_enough else (0.0, 0.0, 0.0)
             if open_enough and since > tr.hesitation_s:
