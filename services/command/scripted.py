@@ -28,7 +28,6 @@ on every tick (neutral while the current segment is for the other hand). Unknown
 """
 from __future__ import annotations
 
-import argparse
 import bisect
 import json
 import logging
