@@ -130,7 +130,14 @@ def collectors(zsession):
 def query(zsession, action: str | None = None, payload: bytes | None = None):
     if payload is None and action is not None:
         payload = AutonomyEnable(header=H0, action=action).encode()
-    replies = list(zsession.get(keys.autonomy_enable(ROBOT), payload=payload, timeout=5))
+    # Right after start the queryable's declaration may not have reached the router yet: no reply
+    # at all then (not an error reply); ask again.
+    deadline = time.monotonic() + 15
+    while True:
+        replies = list(zsession.get(keys.autonomy_enable(ROBOT), payload=payload, timeout=5))
+        if replies or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
     assert replies, "no reply from the autonomy's queryable"
     return replies[0]
 
@@ -161,7 +168,10 @@ def test_enable_disable_by_query_and_by_message(make_settings, zsession, collect
 
 
 def test_slip_events_and_tightening(make_settings, zsession, rig, collectors):
-    svc = AutonomyService(make_settings(AutonomySettings)).start()
+    # Wider max ages than the defaults: a stalled test publisher on a loaded machine must not make
+    # the inputs stale here (staleness has its own test below).
+    svc = AutonomyService(make_settings(AutonomySettings, "autonomy.frame_max_age_ms=500",
+                                        "autonomy.contact_max_age_ms=500", "autonomy.robot_max_age_ms=500")).start()
     state, slips, tightens = collectors["state"], collectors["slip"], collectors["tighten"]
     try:
         wait_until(lambda: state.last() is not None and state.last().state == "idle", timeout=10, what="idle")
@@ -172,7 +182,7 @@ def test_slip_events_and_tightening(make_settings, zsession, rig, collectors):
         time.sleep(0.3)
         assert not slips.items and not tightens.items, "a steady grasp is no slip"
         rig.press(0.0006, shift_y_m=0.001)  # the object slides 1 mm on the gels
-        wait_until(lambda: tightens.items and slips.items, timeout=5, what="slip event and tightening")
+        wait_until(lambda: tightens.items and slips.items, timeout=10, what="slip event and tightening")
         ev, tg = slips.last(), tightens.last()
         assert ev.slip_count == 1 and ev.zeta == pytest.approx(0.01) and ev.p_bar > ev.zeta
         assert ev.sensor_id in SENSORS and ev.grasp_id == 3
@@ -182,7 +192,7 @@ def test_slip_events_and_tightening(make_settings, zsession, rig, collectors):
         # The gripper closes 1 mm and stops: new references, doubled threshold.
         rig.width -= 0.001
         wait_until(lambda: state.last().state == "monitoring" and state.last().zeta == pytest.approx(0.02),
-                   timeout=5, what="re-referenced with zeta = 2 eps_t")
+                   timeout=10, what="re-referenced with zeta = 2 eps_t")
         assert state.last().slip_count == 1
         # The operator opens the gripper: deactivated until the next grasp.
         rig.allowed = False
