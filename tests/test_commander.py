@@ -24,6 +24,7 @@ from .util import T2H, Proc, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
+LOADED_WATCHDOG_MS = 1000
 
 
 # ---- test-side helpers (also used by test_franky_sim and test_command_loop) ------------------------
@@ -37,6 +38,7 @@ class Operator:
         self.seq = 0
         self.sent = 0
         self.last_sent = 0.0  # time.monotonic() of the last sample
+        self.max_gap_s = 0.0  # longest time between two samples (a loaded machine shows here)
         self.running = threading.Event()
         self.running.set()
         self._lock = threading.Lock()
@@ -64,7 +66,10 @@ class Operator:
             self.pub.put(msg.encode())
             self.seq += 1
             self.sent += 1
-            self.last_sent = time.monotonic()
+            now = time.monotonic()
+            if self.last_sent:
+                self.max_gap_s = max(self.max_gap_s, now - self.last_sent)
+            self.last_sent = now
 
     def pause(self) -> float:
         """Stop sending; returns the time of the last sample sent."""
@@ -73,6 +78,7 @@ class Operator:
         return self.last_sent
 
     def resume(self) -> None:
+        self.last_sent = 0.0
         self.running.set()
 
     def close(self) -> None:
@@ -155,7 +161,10 @@ def commander_factory(make_settings):
     started: list[CommanderService] = []
 
     def _make(*overrides: str) -> CommanderService:
-        svc = CommanderService(make_settings(CommanderSettings, *overrides)).start()
+        # Tests that are not about the watchdog widen it so that a loaded machine (several test suites at
+        # once on 2 cores) cannot trip it mid-test; the watchdog tests set the 100 ms default back.
+        svc = CommanderService(make_settings(CommanderSettings, f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}",
+                                             *overrides)).start()
         started.append(svc)
         return svc
 
@@ -207,7 +216,8 @@ def test_deadman_twist_moves_and_release_stops(commander, op, watch):
     assert rest.position_m[0] > s0.position_m[0] + 0.03
 
 
-def test_watchdog_stops_arm_holds_gripper_and_rearms(commander, op, watch):
+def test_watchdog_stops_arm_holds_gripper_and_rearms(commander_factory, op, watch):
+    commander_factory("commander.safety.watchdog_timeout_ms=100")  # the default
     arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0), index_trigger=1.0)  # moving and closing
     time.sleep(0.5)
     assert watch.last().gripper_speed_mps < 0  # closing

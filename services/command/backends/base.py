@@ -34,6 +34,7 @@ class BackendState:
     grasped: bool = False
     error: str = ""  # non-empty while the arm cannot move (reflex, lost connection, ...)
     gripper_error: str = ""  # the last gripper failure (the arm keeps working)
+    time_s: float | None = None  # the robot's own clock where it has one (franky: libfranka state time) [s]
 
 
 class Backend(ABC):

@@ -6,11 +6,14 @@ the commander stops issuing them (it died, it hung, the watchdog zeroed the twis
 runs out after ``motion_duration_ms`` and franky brings the arm to rest by itself. When the twist
 becomes zero one zero-velocity motion is issued so the arm decelerates at once.
 
-Gripper: the Franka Hand's calls block (a move returns when it ends; even reading the state waits
-for the hand's next state packet), so they run on a worker thread that executes the newest request
-and polls the width; the control thread only reads a snapshot. Grasp flag: the hand's own
-``is_grasped`` (set by grasp commands) or a stall of the fingers while closing at a width where
-something must be between them.
+Arm state: reading it blocks until the next state packet while no motion runs, so a reader thread
+polls it (``state_poll_hz``) and :meth:`FrankyBackend.read` returns the newest snapshot, with the
+robot's own clock (``time_s``). The reported twist is franky's end-effector twist.
+
+Gripper: the Franka Hand's calls block (a move returns when it ends; reading the state waits for
+the hand's next state packet), so they run off the control thread (:class:`_GripperWorker`); the
+control thread only reads a snapshot. Grasp flag: the hand's own ``is_grasped`` or a stall of the
+fingers while closing at a width where something must be between them.
 
 franky is imported only when this backend connects, so the rest of T2H runs without it.
 """
@@ -45,11 +48,10 @@ class FrankyConfig(Frozen):
     force_threshold_n: float = Field(30.0, gt=0, description="collision force threshold [N] (franky default)")
     recover_interval_s: float = Field(
         1.0, gt=0, description="after a reflex, try automatic error recovery this often while the twist is zero [s]")
+    state_poll_hz: float = Field(
+        500.0, gt=0, le=1000, description="arm state polling rate of the reader thread [Hz] (the robot sends 1 kHz)")
     gripper: bool = Field(True, description="drive the Franka Hand")
     gripper_poll_hz: float = Field(50.0, gt=0, le=500, description="gripper width polling rate [Hz]")
-    close_command: Literal["move", "grasp"] = Field(
-        "move", description="'move' = position move towards the close width; 'grasp' = force grasp (grasp_force_n)")
-    grasp_force_n: float = Field(20.0, gt=0, le=70, description="force of 'grasp' closing [N]")
     stall_speed_mps: float = Field(0.0005, gt=0, description="fingers slower than this while closing = stalled [m/s]")
     stall_time_s: float = Field(0.15, gt=0, description="a stall this long while closing = an object is grasped [s]")
     stall_min_width_m: float = Field(0.002, ge=0, description="stalls below this width are empty fingers [m]")
@@ -62,10 +64,18 @@ class _GripperSnapshot:
     grasped: bool = False
     error: str = ""
     valid: bool = False
+    max_width_m: float = 0.08
+    time_s: float = 0.0  # the hand's own clock at this reading [s]
 
 
 class _GripperWorker:
-    """Runs the hand's blocking calls off the control thread; newest request wins."""
+    """Runs the hand's blocking calls off the control thread; the newest request wins.
+
+    A move is a blocking ``Gripper.move(width, speed)`` on a thread of its own, so the worker stays free
+    to stop it: a stop request, or a new move while one runs, first sends the hand's ``stop``, which ends
+    the running move on the real hand (it returns). franky-sim never answers a move that a stop ended,
+    so there that thread stays blocked: it is a daemon, counted in ``orphaned_moves``, and harmless.
+    """
 
     def __init__(self, gripper: Any, cfg: FrankyConfig):
         self.g = gripper
@@ -74,6 +84,7 @@ class _GripperWorker:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._request: tuple | None = None
+        self._move_thread: threading.Thread | None = None
         self.snapshot = _GripperSnapshot()
         self._closing = False
         self._stall_since: float | None = None
@@ -81,6 +92,8 @@ class _GripperWorker:
         self._t_prev: float | None = None
         self.commands = 0
         self.errors = 0
+        self.orphaned_moves = 0
+        self.stops = 0  # stop commands the hand acknowledged
         self._thread = threading.Thread(target=self._run, name="franky-gripper", daemon=True)
 
     def start(self) -> None:
@@ -92,7 +105,7 @@ class _GripperWorker:
             self._request = req
         self._wake.set()
 
-    def close(self, timeout_s: float = 2.0) -> None:
+    def close(self, timeout_s: float = 3.0) -> None:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout_s)
@@ -108,42 +121,59 @@ class _GripperWorker:
                 self._execute(req)
             self._poll()
         try:
-            self.g.stop()
+            self._halt_running()
         except Exception:  # the connection may already be gone
             pass
+
+    def _moving(self) -> bool:
+        return self._move_thread is not None and self._move_thread.is_alive()
+
+    def _halt_running(self) -> None:
+        self._closing = False
+        if self._moving():
+            self.g.stop()
+            self.stops += 1
+            self._move_thread.join(0.2)
+            if self._move_thread.is_alive():
+                self.orphaned_moves += 1  # franky-sim: the stopped move is never answered
+        self._move_thread = None
 
     def _execute(self, req: tuple) -> None:
         kind = req[0]
         self.commands += 1
         try:
+            self._halt_running()
             if kind == "stop":
-                self._closing = False
-                self.g.stop()
                 return
             _, width, speed = req
-            width = min(max(width, 0.0), self.g.max_width or 0.08)
+            width = min(max(width, 0.0), self.snapshot.max_width_m or 0.08)
             closing = width < self.snapshot.width_m
             if not closing:
                 self._stall_grasp = False  # opening ends the grasp
             self._closing = closing
             self._stall_since = None
-            if closing and self.cfg.close_command == "grasp":
-                # Wide epsilons: whatever width the object stops the fingers at counts as grasped.
-                self.g.grasp_async(width, speed, self.cfg.grasp_force_n, 0.08, 0.08)
-            else:
-                self.g.move_async(width, speed)
+            t = threading.Thread(target=self._move, args=(width, speed), name="franky-gripper-move", daemon=True)
+            self._move_thread = t
+            t.start()
         except Exception as exc:
             self.errors += 1
             self.snapshot.error = f"gripper {kind}: {exc}"[:200]
             log.warning("gripper %s failed: %s", kind, exc)
+
+    def _move(self, width: float, speed: float) -> None:
+        try:
+            self.g.move(width, speed)  # False when stopped or blocked by an object: both are fine here
+        except Exception as exc:
+            log.info("gripper move to %.4f m ended: %s", width, exc)
 
     def _poll(self) -> None:
         try:
             st = self.g.state
         except Exception as exc:
             self.errors += 1
-            self.snapshot = _GripperSnapshot(self.snapshot.width_m, 0.0, self.snapshot.grasped,
-                                             f"gripper state: {exc}"[:200], self.snapshot.valid)
+            prev = self.snapshot
+            self.snapshot = _GripperSnapshot(prev.width_m, 0.0, prev.grasped, f"gripper state: {exc}"[:200],
+                                             prev.valid, prev.max_width_m, prev.time_s)
             return
         now = time.monotonic()
         prev = self.snapshot
@@ -158,7 +188,8 @@ class _GripperWorker:
                 self._stall_grasp = True
         else:
             self._stall_since = None
-        self.snapshot = _GripperSnapshot(float(st.width), speed, bool(st.is_grasped) or self._stall_grasp, "", True)
+        self.snapshot = _GripperSnapshot(float(st.width), speed, bool(st.is_grasped) or self._stall_grasp, prev.error,
+                                         True, float(st.max_width) or 0.08, float(st.time.to_sec()))
 
 
 class FrankyBackend(Backend):
@@ -174,6 +205,11 @@ class FrankyBackend(Backend):
         self._error = ""
         self._last_recover = 0.0
         self._last_state: BackendState | None = None
+        self._arm: tuple | None = None  # (position, quaternion, linear, angular, robot time [s]) from the reader
+        self._arm_error = ""
+        self._reader: threading.Thread | None = None
+        self._reader_stop = threading.Event()
+        self.state_reads = 0
         self.motions = 0
         self.motion_errors = 0
         self.recoveries = 0
@@ -193,6 +229,7 @@ class FrankyBackend(Backend):
             self.robot.relative_dynamics_factor = c.relative_dynamics_factor
             if self.robot.has_errors:
                 self.robot.recover_from_errors()
+            self._read_arm()  # one synchronous read: read() has a state from the start
         except Exception as exc:
             self.robot = None
             raise BackendError(f"cannot connect to the Franka robot at {c.host}: {type(exc).__name__}: {exc} "
@@ -205,6 +242,8 @@ class FrankyBackend(Backend):
                                    "(set commander.franky.gripper=false to run without it)") from None
             self.gripper = _GripperWorker(hand, c)
             self.gripper.start()
+        self._reader = threading.Thread(target=self._run_reader, name="franky-state", daemon=True)
+        self._reader.start()
         log.info("connected to the Franka robot at %s (realtime %s)", c.host, c.realtime)
 
     # ---- commands ---------------------------------------------------------------------------
@@ -257,31 +296,43 @@ class FrankyBackend(Backend):
         except Exception as exc:
             log.warning("franky error recovery failed: %s", exc)
 
+    # ---- state ------------------------------------------------------------------------------
+    def _read_arm(self) -> None:
+        """One arm state read (blocks for the next state packet while no motion runs: reader thread only)."""
+        cs = self.robot.current_cartesian_state
+        t = self.robot.state.time.to_sec()
+        pose = cs.pose.end_effector_pose
+        tw = cs.velocity.end_effector_twist
+        p, q = pose.translation, pose.quaternion  # quaternion as x, y, z, w
+        lin, ang = tw.linear, tw.angular
+        self._arm = ((float(p[0]), float(p[1]), float(p[2])), (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+                     (float(lin[0]), float(lin[1]), float(lin[2])), (float(ang[0]), float(ang[1]), float(ang[2])),
+                     float(t))
+        self.state_reads += 1
+
+    def _run_reader(self) -> None:
+        period = 1.0 / self.cfg.state_poll_hz
+        while not self._reader_stop.wait(period):
+            robot = self.robot
+            if robot is None:
+                break
+            try:
+                self._read_arm()
+                self._arm_error = ""
+            except Exception as exc:
+                self._arm_error = f"robot state: {type(exc).__name__}: {exc}"[:200]
+                self._reader_stop.wait(0.1)  # lost connection: do not spin
+
     def read(self) -> BackendState:
+        """The newest snapshot of the reader thread (never blocks on the robot)."""
         g = self.gripper.snapshot if self.gripper is not None else _GripperSnapshot()
-        if self.robot is None:
+        if self.robot is None or self._arm is None:
             raise BackendError("franky backend is not connected")
-        try:
-            cs = self.robot.current_cartesian_state
-            pose = cs.pose.end_effector_pose
-            tw = cs.velocity.end_effector_twist
-            p, q = pose.translation, pose.quaternion
-            lin, ang = tw.linear, tw.angular
-            state = BackendState(
-                position_m=(float(p[0]), float(p[1]), float(p[2])),
-                orientation_xyzw=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
-                linear_mps=(float(lin[0]), float(lin[1]), float(lin[2])),
-                angular_radps=(float(ang[0]), float(ang[1]), float(ang[2])),
-                gripper_width_m=g.width_m, gripper_speed_mps=g.speed_mps, grasped=g.grasped,
-                error=self._error, gripper_error=g.error,
-            )
-        except Exception as exc:
-            err = f"robot state: {type(exc).__name__}: {exc}"[:200]
-            last = self._last_state
-            if last is None:
-                raise BackendError(err) from None
-            state = BackendState(last.position_m, last.orientation_xyzw, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-                                 g.width_m, g.speed_mps, g.grasped, err, g.error)
+        pos, quat, lin, ang, t = self._arm
+        if self._arm_error:
+            lin, ang = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)  # unknown: do not report the last motion as ongoing
+        state = BackendState(pos, quat, lin, ang, g.width_m, g.speed_mps, g.grasped,
+                             self._error or self._arm_error, g.error, time_s=t)
         self._last_state = state
         return state
 
@@ -291,14 +342,19 @@ class FrankyBackend(Backend):
         self.gripper_stop()
 
     def counters(self) -> dict[str, int]:
-        c = {"franky_motions": self.motions, "franky_motion_errors": self.motion_errors,
+        c = {"franky_motions": self.motions, "franky_motion_errors": self.motion_errors, "franky_state_reads": self.state_reads,
              "franky_recoveries": self.recoveries}
         if self.gripper is not None:
             c["gripper_commands"] = self.gripper.commands
+            c["gripper_orphaned_moves"] = self.gripper.orphaned_moves
             c["gripper_errors"] = self.gripper.errors
         return c
 
     def close(self) -> None:
+        self._reader_stop.set()
+        if self._reader is not None:
+            self._reader.join(2.0)
+            self._reader = None
         if self.gripper is not None:
             self.gripper.close()
             self.gripper = None
