@@ -508,7 +508,8 @@ def test_silent_connection_is_closed_but_keepalives_keep_it_open(clients, caplog
 
 def test_memory_stays_bounded_with_many_stalled_frames(clients):
     max_payload = 64 * 1024
-    server = make_server(max_connections=8, max_payload_bytes=max_payload, frame_timeout_s=1.0)
+    # the frame timeout leaves time to open all eight on a loaded machine before the first is closed
+    server = make_server(max_connections=8, max_payload_bytes=max_payload, frame_timeout_s=3.0)
     socks = []
     try:
         events = Events(server)
