@@ -9,7 +9,17 @@ STAMP  := $(VENV)/.t2h-installed
 
 venv: $(STAMP)
 
+# Debian packages franky-sim's MuJoCo may load headless (EGL/GL); installed only when missing, as root.
+FRANKY_SIM_DEBS := libegl1 libgl1
+
 $(STAMP): pyproject.toml
+	@missing=""; for p in $(FRANKY_SIM_DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing$$missing (franky-sim / MuJoCo, headless)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
+	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
+	fi
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,franky]'
