@@ -378,15 +378,39 @@ def test_connections_over_the_limit_are_refused_others_unaffected(clients):
         a = connect(server, clients, hands=("right",))
         connect(server, clients, hands=("right",))
         events.wait(Connected, 2)
+        events.wait(Registered, 8)  # both have spoken: neither can be evicted
         s = socket.create_connection(("127.0.0.1", server.port), timeout=WAIT)
         assert closed_by_server(s)
         s.close()
         assert server.counters.get("refused") == 1
         conn_a = events.of(Connected)[0].conn
-        events.wait(Registered, 4, conn_a)
         a.send_inputs("right", index=1.0)
         events.wait(Data, 1, conn_a)
     finally:
+        server.stop()
+
+
+def test_mute_connections_are_evicted_for_a_new_app(clients, caplog):
+    """Sockets that never sent a frame cannot lock the headset out at the connection limit."""
+    caplog.set_level(logging.WARNING, LOGGER)
+    server = make_server(max_connections=2)
+    mute = []
+    try:
+        events = Events(server)
+        mute = [raw(server), raw(server)]  # connected, handshake read, nothing sent
+        events.wait(Connected, 2)
+        app = connect(server, clients, hands=("right",))
+        assert closed_by_server(mute[0]), "the oldest mute connection makes room"
+        conn = events.wait(Connected, 3)[-1].conn
+        events.wait(Registered, 4, conn)
+        app.send_inputs("right", index=0.5)
+        events.wait(Data, 1, conn)
+        assert server.counters.get("evicted") == 1 and server.counters.get("refused") == 0
+        assert not closed_by_server(mute[1], timeout=0.2)  # the other one is left alone
+        wait_until(lambda: any("evicted" in r.getMessage() for r in caplog.records), WAIT, what="eviction logged")
+    finally:
+        for s in mute:
+            s.close()
         server.stop()
 
 

@@ -23,7 +23,10 @@ is buffered), a destination that is not UTF-8, malformed JSON in a command, a pa
 size for its registered type, too many registrations, a peer that stalls mid-frame for
 ``frame_timeout_s`` or stays silent for ``idle_timeout_s`` (the app sends keepalives when idle),
 or one that does not read what we send: that connection is closed and logged (rate-limited), the
-server keeps serving the others and accepting new connections. Memory is bounded: at most
+server keeps serving the others and accepting new connections. At the connection limit, the oldest
+connection that never sent a single frame is closed to admit the newcomer (the apps send a
+keepalive as soon as they connect), so a few mute sockets cannot lock the headset out. Memory is
+bounded: at most
 ``max_connections`` connections, each buffering at most one frame in and
 ``max_send_buffer_bytes`` out; when the consumer does not drain the events the server stops
 reading sockets (TCP flow control pushes back on the apps) instead of growing a queue.
@@ -231,7 +234,7 @@ class _RateLimitedLog:
 
 class _Conn:
     __slots__ = ("id", "sock", "peer", "parser", "outbuf", "mask", "last_rx", "frame_started", "tables",
-                 "skip_next", "warned", "connected_mono")
+                 "skip_next", "warned", "connected_mono", "frames")
 
     def __init__(self, cid: int, sock: socket.socket, peer: str, parser: FrameParser, now: float):
         self.id = cid
@@ -246,6 +249,7 @@ class _Conn:
         self.tables: dict[str, dict[str, str]] = {k: {} for k in _REGISTER.values()}
         self.skip_next = False
         self.warned: set[str] = set()
+        self.frames = 0  # complete frames received (a real app sends a keepalive at once)
 
     def registrations(self) -> int:
         return sum(len(t) for t in self.tables.values())
@@ -264,7 +268,7 @@ class RosTcpServer:
         self._now_ns = now_ns
         self._decoder = decoder
         self.counters = Counters(
-            "connections", "refused", "disconnects", "protocol_errors", "stalled", "idle_closed", "frames_in",
+            "connections", "refused", "evicted", "disconnects", "protocol_errors", "stalled", "idle_closed", "frames_in",
             "bytes_in", "frames_out", "bytes_out", "keepalives", "commands", "unknown_commands",
             "unregistered_topic", "unknown_type", "send_overflow", "dropped_out", "service_frames_skipped")
         self._events: collections.deque[Event] = collections.deque()
@@ -442,7 +446,7 @@ class RosTcpServer:
                 return
             host = addr[0]
             peer = f"[{host}]:{addr[1]}" if ":" in host else f"{host}:{addr[1]}"
-            if len(self._conns) >= self.cfg.max_connections:
+            if len(self._conns) >= self.cfg.max_connections and not self._evict_mute(peer):
                 self.counters.inc("refused")
                 self._warn.warning("refused %s: already %d connections (max_connections)", peer, len(self._conns))
                 sock.close()
@@ -464,6 +468,17 @@ class RosTcpServer:
             self._push(Connected(cid, peer, self._now_ns()))
             self._queue_frame(c, handshake_frame(self.cfg.protocol))  # the handshake goes first
             self._notify()
+
+    def _evict_mute(self, newcomer: str) -> bool:
+        """At the connection limit: close the oldest connection that never sent a single frame (the apps
+        send a keepalive on connect), so idle sockets cannot lock the headset out. False if none."""
+        mute = [c for c in self._conns.values() if c.frames == 0]
+        if not mute:
+            return False
+        oldest = min(mute, key=lambda c: c.connected_mono)
+        self.counters.inc("evicted")
+        self._close(oldest, f"never sent a frame; evicted to admit {newcomer} (max_connections)", error=True)
+        return True
 
     def _on_readable(self, c: _Conn) -> None:
         try:
@@ -487,6 +502,7 @@ class RosTcpServer:
                 if c.id not in self._conns:  # closed while handling an earlier frame (send overflow)
                     return
                 self.counters.inc("frames_in")
+                c.frames += 1
                 self._handle(c, dest, payload, stamp_ns, now)
         except ProtocolError as exc:
             self.counters.inc("protocol_errors")
