@@ -388,8 +388,17 @@ def test_zero_when_feedback_goes_stale_and_back_when_it_returns(bridges, haptics
     wait_until(lambda: any(abs(a - 0.7) < F32 for a in amps(c, "right")), WAIT, what="vibration")
     t_last = hs.pause()
     t_last_wall_ns = hs.last_put_wall_ns
-    zero = wait_until(lambda: [h for h in c.haptics("right") if h.t >= t_last and h.amplitude == 0.0], WAIT,
-                      what="amplitude 0 once stale")[0]
+
+    def final_zero():
+        hs_ = c.haptics("right")
+        last_on = max(i for i, h in enumerate(hs_) if h.amplitude > 0)
+        # the last value's own frame is in (or, should Zenoh have dropped that sample, a while passed)
+        if hs_[last_on].t < t_last and time.monotonic() - t_last < 1.0:
+            return []
+        return [h for h in hs_[last_on + 1:] if h.t >= t_last and h.amplitude == 0.0]
+    # the first zero after the last vibration (under load an early gap in delivery can zero it once
+    # before the last value arrives; that is correct, but not the staleness measured here)
+    zero = wait_until(final_zero, WAIT, what="amplitude 0 once stale")[0]
     delay = (zero.kernel_ns - t_last_wall_ns) / 1e9  # kernel arrival: free of this process's delays
     # stale = older than feedback_max_age_ms (250 ms); zeroed within the loop's 50 ms tick after that
     # (on an idle machine ~255 ms; under load the feedback itself can arrive late and go stale sooner,
