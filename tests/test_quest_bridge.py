@@ -428,6 +428,9 @@ def test_zero_when_the_haptics_service_goes_away(bridges, haptics):
     hs.die()  # feedback keeps coming (a stale publisher), but the service's token is gone
     zero = wait_until(lambda: [h for h in c.haptics("right") if h.t >= t_die and h.amplitude == 0.0], WAIT,
                       what="zero once the service is gone")[0]
+    # settled: the fresh feedback (20 Hz) keeps producing frames, all of them zeros
+    wait_until(lambda: (lambda a: len(a) >= 5 and set(a[-5:]) == {0.0})(amps(c, "right", t_die)), WAIT,
+               what="only zeros")
     t = time.monotonic()
     wait_until(lambda: len(amps(c, "right", t)) >= 3, WAIT, what="more frames")
     assert set(amps(c, "right", t)) == {0.0}
