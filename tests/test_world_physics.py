@@ -350,3 +350,12 @@ def test_fingers_closing_during_a_gap_still_grasp():
     rig.width = rig.spec.width_m - 0.002  # closed onto it while the robot state was missing
     rig.world.resync(Fingers(tuple(rig.pos), rig.q, width_m=rig.width))
     assert rig.step().held
+
+
+def test_off_centre_grasp_of_an_attached_object_does_not_pull_it_off():
+    rig = Rig("grape")
+    rig.pos[1] += 0.003  # TCP 3 mm to the side of the berry
+    rig.step()
+    rig.set_width_for(1.0)
+    st = rig.step(n=20)
+    assert st.held and st.attached and st.position_m == rig.scene.object_start(rig.spec)

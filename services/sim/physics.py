@@ -261,6 +261,7 @@ class World:
         self.in_contact = False
         self.sticking = True
         self.offset: Vec3 = (0.0, 0.0, 0.0)  # object centre in the gripper frame
+        self._oy = 0.0  # its offset along the closing axis (0: centred)
         self.grip_offset: tuple[float, float] = (0.0, 0.0)  # (x, z) where it was gripped
         self.force_n = 0.0
         self.max_force_n = 0.0
@@ -381,7 +382,10 @@ class World:
                 self.resting = False
                 self.in_bowl = False
                 self.dropped = False
-                self.offset = (o[0], 0.0, o[2])  # the fingers centre it between them
+                # The fingers centre a free object between them; an attached one stays where its
+                # stem / port holds it (the gels take up the difference).
+                self._oy = o[1] if self.attached else 0.0
+                self.offset = (o[0], self._oy, o[2])
                 self.grip_offset = (o[0], o[2])
                 self.slip_m = 0.0
                 self.vel = fingers.linear_mps
@@ -490,7 +494,7 @@ class World:
             self.vel = v_new
             self.pos = _add(self.pos, _mul(v_new, h))
             o = rotate_inv(q, _sub(self.pos, p_f))
-            self.offset = (o[0], 0.0, o[2])
+            self.offset = (o[0], self._oy, o[2])
             self.pos = _add(p_f, rotate(q, self.offset))
         self._ground_clamp()
         self._detach_check()
