@@ -133,6 +133,7 @@ class _GripperWorker:
         if self._moving():
             self.g.stop()
             self.stops += 1
+            log.debug("gripper stop acknowledged")
             self._move_thread.join(0.2)
             if self._move_thread.is_alive():
                 self.orphaned_moves += 1  # franky-sim: the stopped move is never answered
@@ -141,6 +142,7 @@ class _GripperWorker:
     def _execute(self, req: tuple) -> None:
         kind = req[0]
         self.commands += 1
+        log.debug("gripper %s at width %.4f m", req, self.snapshot.width_m)
         try:
             self._halt_running()
             if kind == "stop":
