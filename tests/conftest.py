@@ -1,6 +1,8 @@
 """Fixtures: an in-process Zenoh router on a free loopback port, client sessions, settings builders."""
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from services.runtime.config import ZenohConfig, load_settings
@@ -31,12 +33,15 @@ def zsession(router):
         s.close()
 
 
+_EPOCH_NS = time.time_ns()  # one shared simulated-time start for every service a test builds
+
+
 @pytest.fixture
 def make_settings(router):
     """Build a service's settings connected to the test router: make_settings(Model, 'a.b=1', ...)."""
     def _make(model, *overrides: str, speed: float | None = None):
         extra = [f'zenoh.connect=["{router}"]']
         if speed is not None:
-            extra.append(f"clock.speed={speed}")
+            extra += [f"clock.speed={speed}", f"clock.epoch_ns={_EPOCH_NS}"]
         return load_settings(model, overrides=extra + list(overrides), env={})
     return _make

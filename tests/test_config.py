@@ -85,3 +85,11 @@ def test_bad_option_exits_2_with_a_clear_message():
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "haptics.alpha" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_speed_without_shared_epoch_is_refused():
+    from services.runtime.config import ClockConfig
+    with pytest.raises(ValueError, match="epoch_ns"):
+        ClockConfig(speed=4.0)
+    assert ClockConfig(speed=4.0, epoch_ns=1_700_000_000_000_000_000).speed == 4.0
+    assert ClockConfig().speed == 1.0

@@ -53,6 +53,15 @@ class ClockConfig(Frozen):
     speed: float = Field(1.0, gt=0.0, le=100.0, description="time speed factor [-] (1 = real time)")
     epoch_ns: int = Field(0, ge=0, description="shared start of simulated time [ns]; 0 = wall clock")
 
+    @pydantic.model_validator(mode="after")
+    def _epoch_with_speed(self):
+        # Simulated stamps are epoch + (wall - epoch) * speed: with epoch 0 and speed != 1 they would
+        # extrapolate from 1970 (and overflow int64 at speed >~ 5), and no two processes would agree.
+        if self.speed != 1.0 and self.epoch_ns == 0:
+            raise ValueError("clock.speed != 1 needs clock.epoch_ns: the same start time in every process, "
+                             "e.g. --set clock.epoch_ns=$(date +%s%N)")
+        return self
+
 
 class ServiceSettings(Frozen):
     """Settings shared by every service."""
