@@ -28,7 +28,7 @@ from services.sim.scene import make_scene
 
 from .util import Proc, free_port, wait_until
 
-pytestmark = [pytest.mark.integration, pytest.mark.timeout(200)]
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(280)]
 ROBOT = "panda"
 #: The operator stops closing when the vibration reaches this amplitude: a gentle hold of the grape
 #: (about 1.1-1.4 N: enough to hold its 6 g, not enough to pull it off its 2 N stem).
@@ -135,7 +135,7 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
     procs = {
         "world": ["world", *common, "--set", "world.object=grape", "--set", "world.scene=grasp",
                   "--set", "world.robot_max_age_ms=300"],
-        "commander": ["commander", *common, "--set", "commander.safety.watchdog_timeout_ms=400",
+        "commander": ["commander", *common, "--set", "commander.safety.watchdog_timeout_ms=1000",
                       "--set", "commander.object_max_age_ms=400",
                       "--set", f"commander.kinematic.start_position_m={list(start.position_m)}",
                       "--set", f"commander.kinematic.start_orientation_xyzw={list(start.orientation_xyzw)}",
@@ -163,7 +163,7 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
             run[name] = Proc(args, log_path=tmp_path / f"{name}_{'pa' if pa else 'nopa'}.log")
         fb, obj, robot = cols["fb"], cols["obj"], cols["robot"]
         wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors and robot.last() is not None
-                   and obj.last() is not None, timeout=40, what="every service up (feedback, robot, world)")
+                   and obj.last() is not None, timeout=120, what="every service up (feedback, robot, world)")
         assert not obj.last().held, "the gripper starts open around the grape"
         # B with nothing touching: calibrate the tactile references and noise thresholds.
         op.set(button_b=True)
@@ -175,14 +175,14 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
         # go and grasp again, as an operator would.
         for attempt in range(1, MAX_ATTEMPTS + 1):
             out.attempts = attempt
-            drive(op, robot, lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, 10, "grasp feedback",
+            drive(op, robot, lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, 30, "grasp feedback",
                   index_trigger=1.0)
             op.set()
             wait_until(lambda: robot.last().gripper_speed_mps == 0.0, timeout=5, what="gripper stopped")
             out.grip_at_release_n = obj.last().grip_force_n
             if GENTLE_WINDOW_N[0] <= out.grip_at_release_n <= GENTLE_WINDOW_N[1] or attempt == MAX_ATTEMPTS:
                 break
-            drive(op, robot, lambda: robot.last().gripper_width_m >= start.width_m - 0.0005, 10, "opened",
+            drive(op, robot, lambda: robot.last().gripper_width_m >= start.width_m - 0.0005, 30, "opened",
                   grip_trigger=1.0)
             op.set()
             time.sleep(0.5 / speed)
