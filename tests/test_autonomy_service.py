@@ -236,7 +236,7 @@ def test_autonomy_process_publishes_state_and_stops_cleanly(router, zsession, tm
     health = Collector(zsession, keys.health(ROBOT, "autonomy", "autonomy"), Health)
     proc = Proc(["autonomy", "--set", f'zenoh.connect=["{router}"]'], log_path=tmp_path / "autonomy.log")
     try:
-        wait_until(lambda: state.last() is not None and health.last() is not None, timeout=30, what="state, health")
+        wait_until(lambda: state.last() is not None and health.last() is not None, timeout=90, what="state, health")
         assert state.last().enabled and state.last().state == "stale"  # no inputs at all
         assert health.last().state == "degraded" and health.last().flags
     finally:

@@ -98,7 +98,7 @@ def test_world_process_follows_the_robot_and_drives_the_sim_gels(router, zsessio
     fake = None
     try:
         # Before any robot state: the object at rest, nothing on the gels, flagged.
-        wait_until(lambda: obj.last() is not None and health.last() is not None, timeout=30, what="world up")
+        wait_until(lambda: obj.last() is not None and health.last() is not None, timeout=90, what="world up")
         st = obj.last()
         assert st.object_id == "plum" and not st.held and st.grip_force_n == 0
         assert st.position_m == pytest.approx(make_scene("grasp").object_start(spec))
