@@ -33,7 +33,7 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
+import signal
 import sys
 import threading
 import time
@@ -514,10 +514,9 @@ class Experiment:
         codes = {}
         keep = []
         mine = [c for c in self.group.children if c.name in names]
-        import signal as _signal
         for c in reversed(mine):
             if c.alive():
-                c.proc.send_signal(_signal.SIGTERM)
+                c.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + 10.0
         for c in reversed(mine):
             try:
