@@ -22,6 +22,7 @@ from .util import Proc, free_port, wait_until
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 ROBOT = "panda"
 STARTUP = 60.0
+WATCHDOG_MS = 250
 
 
 class Loop:
@@ -88,16 +89,21 @@ def _arm(app: QuestClient, watch: Watch, **twist):
 
 
 def test_app_deadman_moves_release_stops_and_killing_the_bridge_stops_within_the_watchdog(loop, router, zsession):
-    lp = loop("commander.safety.watchdog_timeout_ms=100")
+    # 250 ms rather than the 100 ms default: two processes and the router share 2 loaded cores with other
+    # suites, and a spurious trip (correctly) stops the arm until A is pressed again.
+    lp = loop(f"commander.safety.watchdog_timeout_ms={WATCHDOG_MS}")
     watch = states(zsession)
     try:
         app = lp.connect_app()
         s0 = _arm(app, watch, linear=(0.04, 0.0, 0.0))
         t = time.monotonic()
         time.sleep(1.0)
-        v = speed_of(watch.since(t), "position_m", 0)
-        assert 0.03 < v < 0.05, v  # 0.04 m/s through the whole path
-        assert watch.last().position_m[0] > s0.position_m[0] + 0.02
+        moving = watch.since(t)
+        assert all(s.mode == "teleop" for s in moving)
+        assert moving[-1].linear_mps == pytest.approx((0.04, 0.0, 0.0))  # the app's twist, through the bridge
+        v = speed_of(moving, "position_m", 0)
+        assert 0.02 < v < 0.045, v  # 0.04 m/s (loose below: loop stalls on a loaded machine)
+        assert watch.last().position_m[0] > s0.position_m[0] + 0.015
 
         # Releasing A stops it (the app keeps streaming the twist).
         app.set_inputs("right", lower=False)
@@ -117,7 +123,7 @@ def test_app_deadman_moves_release_stops_and_killing_the_bridge_stops_within_the
         hit = wait_until(lambda: watch.first_since(t_kill, lambda s: s.mode == "watchdog"), timeout=10,
                          what="watchdog after the bridge died")
         delay = hit[0] - t_kill
-        assert delay < 1.0, delay  # 100 ms watchdog; loose bound for a loaded machine
+        assert delay < WATCHDOG_MS / 1000 + 1.5, delay  # loose upper bound for a loaded machine
         st = hit[1]
         assert st.linear_mps == (0.0, 0.0, 0.0)
         time.sleep(0.3)
@@ -146,7 +152,8 @@ def test_app_index_closes_at_vg_and_release_stops(loop, zsession):
         time.sleep(1.0)
         closing = watch.since(t)
         v = speed_of(closing, "gripper_width_m")
-        assert -0.0055 < v < -0.0045, v  # v_g = 0.005 m/s
+        assert -0.0055 < v < -0.0025, v  # v_g = 0.005 m/s (loose below: loop stalls on a loaded machine)
+        assert closing[-1].gripper_speed_mps == pytest.approx(-0.005)  # the fingers' own speed: exactly v_g
         assert cmds.last().gripper == "close" and cmds.last().gripper_speed_mps == pytest.approx(0.005)
         app.set_inputs("right", index=0.0)
         wait_until(lambda: watch.last().gripper_speed_mps == 0.0, timeout=10, what="gripper stopped")

@@ -279,27 +279,23 @@ def test_arm_moves_as_commanded_and_stops_on_release(franky_commander, trace, op
         cmds.close()
 
 
-def test_arm_stops_when_operator_commands_stop(franky_factory, op, watch):
-    svc = franky_factory(watchdog_ms=300)  # short, yet no spurious trips in-process on a loaded machine
-    trace = Trace(lambda: svc.measured)
-    try:
-        _watchdog_stop(trace, op, watch)
-    finally:
-        trace.close()
-
-
-def _watchdog_stop(trace, op, watch):
+def test_arm_stops_when_operator_commands_stop(franky_commander, trace, op, watch):
+    """The operator stream stops (the bridge or the network died): the watchdog zeroes the twist and the
+    arm comes to rest. (The watchdog is widened for in-process runs on a loaded machine; its 100 ms default
+    is tested with the kinematic backend and through the bridge.)"""
     s0 = arm_deadman(op, watch, linear_mps=(0.0, 0.0, -0.03))
     trace.wait_robot(0.4)
     assert watch.last().mode == "teleop" and watch.last().position_m[2] < s0.position_m[2] - 0.005
     wall_last = op.pause()
-    wait_until(lambda: watch.last().mode == "watchdog", timeout=10, what="watchdog")
-    t_last = trace.at_wall(wall_last)
+    hit = wait_until(lambda: watch.first_since(wall_last, lambda s: s.mode == "watchdog"), timeout=30,
+                     what="watchdog")
+    t_trip = trace.at_wall(hit[0])
     trace.wait_robot(0.8)
-    latency, travel = _rest_after(trace.between(t_last, 1e18), t_last)
-    print(f"\nfranky-sim arm: at rest {latency:.3f} s (robot clock) after the last operator sample "
-          f"(watchdog 300 ms of wall time), {travel * 1000:.1f} mm further")
-    assert latency is not None and latency < 0.8, latency
+    latency, travel = _rest_after(trace.between(t_trip, 1e18), t_trip)
+    print(f"\nfranky-sim arm: watchdog {hit[0] - wall_last:.3f} s (wall) after the last operator sample "
+          f"(timeout {LOADED_WATCHDOG_MS} ms), arm at rest {latency:.3f} s (robot clock) later, "
+          f"{travel * 1000:.1f} mm further")
+    assert latency is not None and latency < 0.4, latency
     s = watch.last()
     assert s.mode == "watchdog" and s.linear_mps == pytest.approx((0.0, 0.0, 0.0), abs=1e-3)
 
@@ -333,7 +329,8 @@ def test_motion_runs_out_by_itself_when_the_commander_stops_issuing(franky_sim):
 
 def test_commander_process_with_franky_backend_stops_on_sigterm(franky_sim, router, zsession, tmp_path):
     env = {"T2H_ZENOH__CONNECT": f'["{router}"]'}
-    proc = Proc(["commander", "--set", "commander.backend=franky", "--set", f"commander.franky.host={franky_sim.host}"],
+    proc = Proc(["commander", "--set", "commander.backend=franky", "--set", f"commander.franky.host={franky_sim.host}",
+                 "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}"],
                 env=env, log_path=tmp_path / "commander.log")
     watch = states(zsession)
     op = Operator(zsession)
@@ -341,7 +338,7 @@ def test_commander_process_with_franky_backend_stops_on_sigterm(franky_sim, rout
         wait_until(lambda: watch.last() is not None, timeout=60, what="first state from the process")
         assert watch.last().backend == "franky"
         s0 = arm_deadman(op, watch, linear_mps=(-0.03, 0.0, 0.0))
-        wait_until(lambda: watch.last().position_m[0] < s0.position_m[0] - 0.01, timeout=10, what="moving")
+        wait_until(lambda: watch.last().position_m[0] < s0.position_m[0] - 0.005, timeout=60, what="moving")
         rc = proc.stop(signal.SIGTERM, timeout=20)
     finally:
         op.close()

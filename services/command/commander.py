@@ -305,7 +305,9 @@ class CommanderService(Service):
         cfg = self.cfg
         tick = Ticker(self.clock, cfg.control_rate_hz)
         every = max(1, int(cfg.control_rate_hz // cfg.state_rate_hz))
-        max_dt = 5.0 / cfg.control_rate_hz  # after a stall, do not integrate one huge step
+        # After a stall (a loaded machine), integrate the time that passed, but at most 0.1 s: as long as a
+        # real arm's last velocity motion would have kept it moving, no longer.
+        max_dt = max(5.0 / cfg.control_rate_hz, 0.1)
         last = self.clock.monotonic()
         n = 0
         self.publish()
