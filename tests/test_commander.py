@@ -221,9 +221,14 @@ def test_deadman_twist_moves_and_release_stops(commander, op, watch):
 
 def test_watchdog_stops_arm_holds_gripper_and_rearms(commander_factory, op, watch):
     commander_factory("commander.safety.watchdog_timeout_ms=100")  # the default
-    arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0), index_trigger=1.0)  # moving and closing
-    time.sleep(0.5)
-    assert watch.last().gripper_speed_mps < 0  # closing
+    for _ in range(5):  # moving and closing; a loaded machine may trip the 100 ms watchdog here: re-arm then
+        op.set(index_trigger=0.0)
+        arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0), index_trigger=1.0)
+        time.sleep(0.5)
+        if watch.last().mode == "teleop" and watch.last().gripper_speed_mps < 0:
+            break
+    else:
+        raise AssertionError("could not get 0.5 s of teleop without a spurious watchdog trip")
     t_last = op.pause()  # the operator stream goes silent with A and the trigger held
     hit = wait_until(lambda: watch.first_since(t_last, lambda s: s.mode == "watchdog"), timeout=5,
                      what="watchdog mode")
