@@ -372,7 +372,9 @@ def test_gripper_closes_stops_opens_stops(franky_commander, op, watch, zsession)
         print(f"\nfranky-sim hand: closed {w0 * 1000:.1f} -> {w_rel * 1000:.1f} mm at the release, came to rest at "
               f"{a * 1000:.1f} mm and held ({(b - a) * 1000:+.2f} mm over 0.5 s of hand time)")
         # franky-sim's hand does not always stop where the stop found it (seen: acknowledged at 36.6 mm, at
-        # rest at 6.3 mm); what must hold is that it comes to rest and stays there.
+        # rest at 6.3 mm). Reproduced with plain franky calls and no T2H code: with an arm client connected,
+        # a move sent just before a stop still runs to its target after the acknowledged stop. What must hold
+        # here is that the fingers come to rest and stay there.
         assert 0.0 <= a < w0 - 0.001 and abs(b - a) < 2e-4, (w0, w_rel, a, b)
 
         op.set(grip_trigger=1.0)  # a new command after a stop must work (franky-sim's stop quirk)
