@@ -21,7 +21,6 @@ explicit reset; SIGTERM -> arm stopped, gripper stopped, a last state with mode 
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
