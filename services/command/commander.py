@@ -52,6 +52,8 @@ class CommanderConfig(Frozen):
     state_rate_hz: float = Field(100.0, gt=0, le=1000, description="robot state publication rate [Hz] (>= 100)")
     follow_world: bool = Field(True, description="kinematic backend: read the simulated world's grip force")
     object_max_age_ms: float = Field(200.0, gt=0, description="world object state older than this is ignored [ms]")
+    object_lost_ms: float = Field(2000.0, gt=0, description="no world object state for this long: the world is gone, "
+                                  "the grasp flag falls back to the fingers; shorter gaps keep the last grip force [ms]")
     publish_command: bool = Field(True, description="publish the applied command on robot/command")
     stop_timeout_s: float = Field(2.0, gt=0, le=30, description="on shutdown, wait this long for the arm to rest [s]")
     mapping: MappingConfig = Field(default_factory=MappingConfig)
@@ -141,7 +143,13 @@ class CommanderService(Service):
         tightens = [rec.msg for rec in self.tighten_in.take()]
         if self.object_in is not None:
             rec = self.object_in.fresh()
-            self.backend.observe_object(rec.msg.grip_force_n if rec is not None else None)
+            age_obj = self.object_in.age_s()
+            if rec is not None:
+                self.backend.observe_object(rec.msg.grip_force_n)
+            elif age_obj is None or age_obj > self.cfg.object_lost_ms / 1000.0:
+                self.backend.observe_object(None)  # no world (any more): fingers alone decide the grasp flag
+            # else: the world is late (a loaded machine, a network hiccup): keep its last grip force, so a
+            # short gap does not end the grasp and start a new grasp id (which resets the autonomy).
 
         m = self.measured
         d = self.arbiter.step(command, fresh, Measured(m.position_m, m.gripper_width_m, m.grasped, m.error), tightens)
