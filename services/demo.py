@@ -250,21 +250,135 @@ def print_summary(s: dict) -> None:
     print(f"  plot                {s['plot']}")
 
 
+def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grape", pa: bool = True) -> dict:
+    """The whole teleoperation loop: one run of the paper's task by the scripted experienced operator.
+
+    Every service is its own process over Zenoh (the experiment's runner: router, sensor(sim),
+    haptics, autonomy, commander(kinematic), world, operator); the demo adds a listener for the
+    latency figures and the services' health.
+    """
+    from services.runtime.clock import Clock
+    from services.sim.experiment import Experiment, Progress, RunnerConfig, RunSpec, plot_feedback, run_seed
+
+    cfg = RunnerConfig(speed=speed, out=out, seed=seed, variation=0.0)
+    spec = RunSpec(0, obj, "experienced", "experienced", pa, 0, run_seed(seed, obj, "experienced", pa, 0))
+    progress = Progress(1)
+    lat_ms: list[float] = []
+    health: dict[str, Health] = {}
+    with Experiment(cfg, progress) as exp:
+        clock = Clock(speed, exp.epoch_ns)
+
+        def on_feedback(sample):
+            now = clock.now_ns()
+            try:
+                m = decode(sample.payload.to_bytes(), HapticFeedback)
+            except DecodeError:
+                return
+            if m.state == "active" and m.frame_stamps_ns:
+                lat_ms.append((now - max(m.frame_stamps_ns.values())) / 1e6 / speed)  # wall ms
+
+        def on_health(sample):
+            try:
+                h = decode(sample.payload.to_bytes(), Health)
+            except DecodeError:
+                return
+            health[h.service] = h
+
+        subs = [exp.session.declare_subscriber(keys.haptic_feedback(ROBOT), on_feedback),
+                exp.session.declare_subscriber(keys.health_all(ROBOT), on_health)]
+        try:
+            result = exp.run(spec, keep_trace=True)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+        progress.finished(result)
+        traces = dict(exp.traces)
+        codes = exp.close()
+    lat = np.array(lat_ms)
+    summary = {
+        "scenario": f"{obj}, scripted experienced operator, partial autonomy {'on' if pa else 'off'} (SIMULATION)",
+        "success": result.success,
+        "result": result.operator.get("result", result.error or "?"),
+        "duration_s": None if result.duration_s is None else round(result.duration_s, 1),
+        "min_opening_cm": None if result.min_opening_m is None else round(result.min_opening_m * 100, 2),
+        "slips": result.slips,
+        "drops": result.drops,
+        "damaged": result.damaged,
+        "max_grip_force_n": result.max_force_n,
+        "wall_s": round(result.wall_s, 1),
+        "latency_frame_to_feedback_ms": {
+            "p50": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
+            "p99": round(float(np.percentile(lat, 99)), 2) if len(lat) else None,
+            "samples": int(len(lat)),
+        },
+        "haptics_latency_ms": {k: round(v, 2) for k, v in (health["haptics"].latency_ms.items()
+                                                           if "haptics" in health else {})},
+        "decode_errors": {k: h.counters.get("decode_errors", 0) for k, h in health.items()},
+        "exit_codes": {**result.exit_codes, **codes},
+    }
+    plot_path = plot_feedback(traces, out / "feedback.png", obj=obj)
+    summary["plot"] = str(plot_path) if plot_path else None
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "trace.json").write_text(json.dumps(traces) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def print_loop_summary(s: dict) -> None:
+    print(f"\nT2H demo summary: {s['scenario']}")
+    print(f"  result              {s['result']} ({'success' if s['success'] else 'NOT completed'})")
+    print(f"  duration            {s['duration_s']} s (task time, simulated clock; {s['wall_s']} s wall)")
+    print(f"  min gripper opening {s['min_opening_cm']} cm")
+    print(f"  #slip (PA)          {s['slips']}   drops {s['drops']}")
+    print(f"  damage              {'DAMAGED' if s['damaged'] else 'no damage'} (max grip force {s['max_grip_force_n']} N)")
+    lat = s["latency_frame_to_feedback_ms"]
+    print(f"  frame -> feedback   p50 {lat['p50']} ms, p99 {lat['p99']} ms ({lat['samples']} samples, at the receiver)")
+    if s["haptics_latency_ms"]:
+        print(f"  haptics (health)    {s['haptics_latency_ms']}")
+    print(f"  decode errors       {s['decode_errors']}")
+    print(f"  processes exited    {s['exit_codes']}")
+    print(f"  plot                {s['plot']}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="t2h demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="t2h demo", description=(
+        "The whole T2H loop on simulated hardware, every service its own process: the scripted experienced\n"
+        "operator picks the grape with partial autonomy on; summary and feedback plot at the end.\n"
+        "--tactile runs the first, tactile-only demo (sensor + haptics + a scripted press)."),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="out/demo", help="folder for the plot, summary.json and process logs")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensors")
-    p.add_argument("--quick", action="store_true", help="a short run (two shallow presses, ~15 s) for CI")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensors, object and operator")
+    p.add_argument("--tactile", action="store_true", help="the tactile-only demo (three presses, about a minute)")
+    p.add_argument("--quick", action="store_true", help="shorter: the loop at speed 3 / two shallow presses")
+    p.add_argument("--speed", type=float, default=None, help="clock speed factor of the loop demo (default 1)")
+    p.add_argument("--object", default="grape", help="object of the loop demo (one of the nine)")
+    p.add_argument("--no-pa", action="store_true", help="loop demo without partial autonomy")
     args = p.parse_args(argv)
     out = Path(args.out)
     try:
-        summary = run_tactile_demo(out, seed=args.seed, quick=args.quick)
+        if args.tactile:
+            summary = run_tactile_demo(out, seed=args.seed, quick=args.quick)
+        else:
+            from services.sim import objects
+            try:
+                objects.get(args.object)
+            except ValueError as exc:
+                p.error(str(exc))
+            speed = args.speed if args.speed is not None else (3.0 if args.quick else 1.0)
+            if not 0 < speed <= 100:
+                p.error("--speed must be in (0, 100]")
+            summary = run_loop_demo(out, seed=args.seed, speed=speed, obj=args.object, pa=not args.no_pa)
     except KeyboardInterrupt:
         print("\ninterrupted; every process stopped", file=sys.stderr)
         return 130
     except RuntimeError as exc:
         print(f"\nt2h demo failed: {exc}", file=sys.stderr)
         return 1
-    print_summary(summary)
+    if args.tactile:
+        print_summary(summary)
+    else:
+        print_loop_summary(summary)
     bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
-    return 1 if bad else 0
+    if bad:
+        print(f"processes that did not exit cleanly: {bad}", file=sys.stderr)
+    return 1 if bad or not summary.get("success", True) else 0
