@@ -9,14 +9,15 @@ STAMP  := $(VENV)/.t2h-installed
 
 venv: $(STAMP)
 
-# Debian packages franky-sim's MuJoCo may load headless (EGL/GL); installed only when missing, as root.
-FRANKY_SIM_DEBS := libegl1 libgl1
+# Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
+# may load headless; openssl for the WAN test's certificates.
+FRANKY_SIM_DEBS := libegl1 libgl1 openssl
 
 $(STAMP): pyproject.toml
 	@missing=""; for p in $(FRANKY_SIM_DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    echo "installing$$missing (franky-sim / MuJoCo, headless)"; \
+	    echo "installing$$missing (Debian packages for the tests)"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
 	fi
