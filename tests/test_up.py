@@ -55,14 +55,32 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
             session.declare_subscriber(keys.robot_state("panda"),
                                        lambda s: robot.append(decode(s.payload.to_bytes(), RobotState))),
         ]
-        expected = {"sensor", "haptics", "autonomy", "commander", "quest_bridge"}
+        expected = {"sensor", "haptics", "autonomy", "commander", "quest_bridge", "world"}
         wait_until(lambda: expected <= services, timeout=40, what=f"health from {expected} (got {services})")
         # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
         wait_until(lambda: feedback and feedback[-1].state == "active", timeout=30, what="calibrated feedback")
         assert feedback[-1].amplitude == 0.0
         wait_until(lambda: robot and robot[-1].backend == "kinematic", what="kinematic robot state")
-        with socket.create_connection(("127.0.0.1", qport), timeout=5):
-            pass  # the headset's port accepts connections
+        # the grasp scene: the gripper starts open around the plum, a few mm wider than it
+        from services.sim import objects
+        from services.sim.scene import make_scene
+        start = make_scene("grasp").gripper_start(objects.get("plum"))
+        assert robot[-1].gripper_width_m == pytest.approx(start.width_m, abs=1e-4)
+        assert robot[-1].position_m == pytest.approx(start.position_m, abs=1e-4)
+        assert start.width_m > objects.get("plum").width_m
+        # a Quest app connects, holds the index trigger and feels the plum within seconds
+        from .quest_client import QuestClient
+        with QuestClient("127.0.0.1", qport) as app:  # connects (handshake checked)
+            app.start_stream(72.0)
+            time.sleep(0.5)  # triggers released first (the mapping requires it at start)
+            app.set_inputs("right", index=1.0)
+            t_close = time.monotonic()
+            wait_until(lambda: [h for h in app.haptics("right") if h.amplitude > 0.2], timeout=30,
+                       what="vibration on the right controller")
+            felt_after = time.monotonic() - t_close
+            app.set_inputs("right", index=0.0)
+            app.stop_stream()
+        assert felt_after < 15  # 6 mm of travel at 5 mm/s, plus the squeeze
         for s in subs:
             s.undeclare()
         p.send_signal(signal.SIGINT)
