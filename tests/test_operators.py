@@ -252,3 +252,33 @@ def test_letting_go_of_a_wide_object_waits_only_as_far_as_the_gripper_opens():
     brain.est_width_m = 0.06
     w.run(brain)
     assert brain.result == "placed", brain.summary()
+
+
+def test_object_and_hand_are_compared_at_the_same_instant():
+    # The object stream lags the robot stream by 0.1 s while the hand carries the plum at ~6 cm/s:
+    # compared naively that is a 6 mm "slide"; compared at the object's stamp it is none.
+    import collections
+    from services.sim.operators import SimOperatorService
+
+    class Lagged(ToyWorld):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.hist = collections.deque(maxlen=40)
+
+        def observe(self):
+            self.hist.append((self.t, tuple(self.tcp), tuple(self.obj)))
+            t_obj, tcp_then, obj_then = self.hist[0] if len(self.hist) < 7 else self.hist[-7]
+            return Observation(t=self.t, tcp_m=tuple(self.tcp), gripper_width_m=self.width, robot_mode="teleop",
+                               f=self.f(), object_m=obj_then, tcp_at_object_m=tcp_then)
+
+    w = Lagged("plum", need_mm=0.5)
+    brain = OperatorBrain(get_profile("experienced"), "plum", seed=3)
+    w.run(brain)
+    assert brain.result == "placed" and brain.regrips == 0, brain.summary()
+
+    holder = type("H", (), {})()
+    holder._tcp_hist = collections.deque([(0, (0.0, 0.0, 0.0)), (10, (1.0, 2.0, 0.0)), (20, (1.0, 2.0, 4.0))])
+    at = SimOperatorService._tcp_at
+    assert at(holder, 5) == (0.5, 1.0, 0.0)
+    assert at(holder, 15) == (1.0, 2.0, 2.0)
+    assert at(holder, -1) == (0.0, 0.0, 0.0) and at(holder, 99) == (1.0, 2.0, 4.0)

@@ -150,12 +150,19 @@ class RunResult:
     wall_s: float = 0.0
     speed: float = 1.0
     error: str = ""
-    retried: str = ""  # set if the run was repeated after a long-lived process died
+    retried: str = ""  # set if the run was repeated (a long-lived process died, or the machine stalled it)
+    stalls: int = 0
+    max_gap_s: float = 0.0
 
     def row(self) -> dict:
         d = dataclasses.asdict(self.spec)
         d.update({k: v for k, v in dataclasses.asdict(self).items() if k not in ("spec",)})
         return d
+
+
+#: A gap in the commander's 100 Hz robot state longer than this (simulated s) means the machine did
+#: not give the processes their time: the fast clock ran on while they stood still.
+STALL_S = 1.0
 
 
 class Recorder:
@@ -193,6 +200,8 @@ class Recorder:
             self.f: float = 0.0
             self.width: float | None = None
             self.t_last: int | None = None
+            self.stalls = 0  # robot-state gaps longer than STALL_S (the machine starved a process)
+            self.max_gap_s = 0.0
             self.trace: list[tuple[int, float]] = []
             self.errors = 0
 
@@ -223,6 +232,11 @@ class Recorder:
             return
         with self.lock:
             self.width = m.gripper_width_m
+            if self.t_last is not None and self.t_start is not None and self.t_end is None:
+                gap = (m.header.stamp_ns - self.t_last) / 1e9
+                self.max_gap_s = max(self.max_gap_s, gap)
+                if gap > STALL_S:
+                    self.stalls += 1
             self.t_last = m.header.stamp_ns
             if self.held and self.t_start is not None and self.t_end is None:
                 self.min_open = m.gripper_width_m if self.min_open is None else min(self.min_open, m.gripper_width_m)
@@ -492,6 +506,7 @@ class Experiment:
             res.slip_onsets = len(rec.slip_onsets)
             res.damaged = rec.damaged
             res.max_force_n = round(rec.max_force, 3)
+            res.stalls, res.max_gap_s = rec.stalls, round(rec.max_gap_s, 3)
             if keep_trace:
                 t0 = rec.t_first_ctl or (rec.trace[0][0] if rec.trace else 0)
                 self.traces[f"{spec.object}/{'on' if spec.pa else 'off'}"] = {
@@ -708,6 +723,13 @@ def run_protocol(specs: list[RunSpec], cfg: RunnerConfig, progress: Progress | N
                       file=sys.stderr, flush=True)
                 r = ex.run(spec, keep_trace=want)
                 r.retried = what
+            elif r.stalls:
+                # The machine starved the processes (other load): simulated time ran on while they
+                # stood still, so this run measures the machine, not the task. Repeat it once.
+                why = f"stalled ({r.stalls} robot-state gaps, longest {r.max_gap_s:.2f} s)"
+                print(f"t2h experiment: {spec.label} {why}; repeating the run", file=sys.stderr, flush=True)
+                r = ex.run(spec, keep_trace=want)
+                r.retried = why
             if want and r.success:
                 traced.add(key)
             results.append(r)
@@ -717,7 +739,7 @@ def run_protocol(specs: list[RunSpec], cfg: RunnerConfig, progress: Progress | N
     meta = {"speed": cfg.speed, "fps": cfg.fps, "seed": cfg.seed, "variation": cfg.variation,
             "runs": len(results), "successful": sum(r.success for r in results),
             "wall_s": round(time.monotonic() - t0, 1), "max_run_s": cfg.max_run_s,
-            "infra_restarts": ex.infra_restarts}
+            "infra_restarts": ex.infra_restarts, "repeated_runs": sum(bool(r.retried) for r in results)}
     return results, traces, meta
 
 

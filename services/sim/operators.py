@@ -199,6 +199,10 @@ class Observation:
     robot_mode: str | None = None
     f: float | None = None
     object_m: Vec3 | None = None
+    #: Where the TCP was when the object was where ``object_m`` says (both seen at the same instant:
+    #: the two streams arrive with different delays, and comparing the newest of each would make a
+    #: moving hand look as if the object slid in it).
+    tcp_at_object_m: Vec3 | None = None
 
 
 @dataclass(frozen=True)
@@ -380,6 +384,7 @@ class OperatorBrain:
                 or seen.gripper_width_m is None:
             return Controls()  # waiting until everything is in view
         tcp, width, f, obj = seen.tcp_m, seen.gripper_width_m, seen.f, seen.object_m
+        tcp_o = seen.tcp_at_object_m or tcp  # the hand at the instant the object was seen
         ph = self.phase
         since = t - self.phase_t
         tr = self.traits
@@ -464,14 +469,14 @@ class OperatorBrain:
                     return Controls((0.0, 0.0, 0.0), a)
                 if self.obj_offset is None:
                     # Where the object sits in the fingers, as they see it now.
-                    self.obj_offset = np.array(obj) - np.array(tcp)
+                    self.obj_offset = np.array(obj) - np.array(tcp_o)
                 if self.spec.attached_at_start and self.resume_phase is None and self.obj_start_z is not None \
                         and abs(obj[2] - self.obj_start_z) < 0.01:
                     self.pull_start_z = tcp[2]
                     self._go("detach", t)
                 elif self.resume_phase is not None:
                     nxt, self.resume_phase = self.resume_phase, None
-                    self.obj_offset = np.array(obj) - np.array(tcp)
+                    self.obj_offset = np.array(obj) - np.array(tcp_o)
                     self._go(nxt, t, "resumed after regrip")
                 else:
                     self._go("lift", t)
@@ -485,7 +490,7 @@ class OperatorBrain:
             self._drop_since = ((self._drop_since if self._drop_since is not None else t)
                                 if f < self.f_hold * (1.0 - self.profile.slip_drop) else None)
             gone = self.f_hold > 0.2 and self._low_since is not None and t - self._low_since >= FEEL_S
-            if gone or (self._object_dropped(tcp, obj) and not (
+            if gone or (self._object_dropped(tcp_o, obj) and not (
                     ph == "detach" and abs(obj[2] - (self.obj_start_z or obj[2])) < 0.005)):
                 if self._in_bowl(obj) and ph == "lower":
                     self._go("release", t, "it fell into the bowl")
@@ -494,7 +499,7 @@ class OperatorBrain:
                     self._go("recover", t, "felt it go" if gone else "saw it drop")
                 return Controls((0.0, 0.0, 0.0), a)
             felt = self.f_hold > 0.2 and self._drop_since is not None and t - self._drop_since >= 0.5 * FEEL_S
-            seen = self._object_slides(tcp, obj)
+            seen = self._object_slides(tcp_o, obj)
             if felt or seen:
                 # It is slipping: stop and squeeze harder.
                 self.regrips += 1
@@ -508,7 +513,7 @@ class OperatorBrain:
             # Pull up slowly; it is off when the object visibly comes along.
             target = (tcp[0], tcp[1], (self.pull_start_z or tcp[2]) + plan.detach_pull_m)
             v = self._hand_towards(tcp, target, dt, speed=self.profile.pull_speed_mps)
-            if self.obj_start_z is not None and obj[2] - self.obj_start_z > 0.012 and self._object_follows(tcp, obj):
+            if self.obj_start_z is not None and obj[2] - self.obj_start_z > 0.012 and self._object_follows(tcp_o, obj):
                 self._go("lift", t, "came off")
             elif tcp[2] - (self.pull_start_z or tcp[2]) > plan.detach_pull_m - 0.005:
                 # Fingers went up, the object stayed: they slid off. Open and try again.
@@ -635,11 +640,14 @@ class SimOperatorService(Service):
         self.robot_in = self.subscribe(keys.robot_state(self.robot), RobotState, keys.STATE, age)
         self.obj_in = self.subscribe(keys.sim_object(self.robot), ObjectState, keys.STATE, age)
         self.out = self.publisher(keys.controller_state(self.robot, cfg.hand), keys.CONTROL)
+        self._tcp_hist: collections.deque[tuple[int, Vec3]] = collections.deque(maxlen=256)
         self.log.info("operator %s (%s), object %s, seed %d: traits %s", cfg.profile,
                       self.brain.profile.description, cfg.object, cfg.seed, self.brain.traits)
 
     def observe(self, t: float) -> Observation:
         fb, rb, ob = self.fb_in.fresh(), self.robot_in.fresh(), self.obj_in.fresh()
+        if rb is not None and (not self._tcp_hist or self._tcp_hist[-1][0] < rb.msg.header.stamp_ns):
+            self._tcp_hist.append((rb.msg.header.stamp_ns, rb.msg.position_m))
         f = None
         if fb is not None:
             # A vibration the operator can feel; a stale / uncalibrated stream vibrates at 0.
@@ -651,7 +659,24 @@ class SimOperatorService(Service):
             robot_mode=rb.msg.mode if rb else None,
             f=f,
             object_m=ob.msg.position_m if ob else None,
+            tcp_at_object_m=self._tcp_at(ob.msg.header.stamp_ns) if ob else None,
         )
+
+    def _tcp_at(self, stamp_ns: int) -> Vec3 | None:
+        """The TCP position at ``stamp_ns`` (linear interpolation in the robot-state history)."""
+        h = self._tcp_hist
+        if not h:
+            return None
+        if stamp_ns <= h[0][0]:
+            return h[0][1]
+        prev = h[0]
+        for cur in h:
+            if cur[0] >= stamp_ns:
+                span = cur[0] - prev[0]
+                u = (stamp_ns - prev[0]) / span if span > 0 else 1.0
+                return tuple(a + u * (b - a) for a, b in zip(prev[1], cur[1]))  # type: ignore[return-value]
+            prev = cur
+        return h[-1][1]
 
     def publish(self, c: Controls) -> None:
         self.out.put(ControllerState(header=self.out.header(), hand=self.cfg.hand, linear_mps=c.linear_mps,
