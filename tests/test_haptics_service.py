@@ -275,10 +275,12 @@ def test_slip_event_plays_a_distinct_pattern_when_enabled(make_settings, sources
         pub.put(SlipEvent(header=Header(seq=0, stamp_ns=time.time_ns(), source="test"), sensor_id="left",
                           p_bar=0.05, zeta=0.01, slip_count=1).encode())
         wait_until(lambda: any(m.pattern == "slip" for m in fb.since(t)), what="slip pattern")
-        time.sleep(0.6)
+        wait_until(lambda: fb.last().pattern == "continuous", what="back to the continuous feedback after the pattern")
         after = fb.since(t)
-        slip = [m.amplitude for m in after if m.pattern == "slip"]
-        assert 1.0 in slip and 0.0 in slip  # pulses, not the steady amplitude
+        slip = [m for m in after if m.pattern == "slip"]
+        assert 1.0 in [m.amplitude for m in slip] and 0.0 in [m.amplitude for m in slip]  # pulses, not steady
+        span_ms = (slip[-1].header.stamp_ns - slip[0].header.stamp_ns) / 1e6
+        assert span_ms < 300 + 100  # slip_pattern_ms, plus one feedback period of slack
         assert after[-1].pattern == "continuous" and 0.3 < after[-1].amplitude < 0.95
     finally:
         pub.undeclare()
@@ -286,10 +288,13 @@ def test_slip_event_plays_a_distinct_pattern_when_enabled(make_settings, sources
         svc.stop()
 
 
-def test_calibrate_command_reports_progress_and_result(haptics, sources, router, tmp_path):
+def test_calibrate_command_reports_progress_and_result(haptics, sources, router, zsession, tmp_path):
     import subprocess
     import sys
     from .util import ROOT
+    fb = Collector(zsession, keys.haptic_feedback(ROBOT), HapticFeedback)
+    wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors, what="fresh frames")
+    fb.close()
     out = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--set", f'zenoh.connect=["{router}"]',
                           "--timeout", "30"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
