@@ -163,6 +163,8 @@ class RunResult:
 #: A gap in the commander's 100 Hz robot state longer than this (simulated s) means the machine did
 #: not give the processes their time: the fast clock ran on while they stood still.
 STALL_S = 1.0
+#: How often a stalled run is repeated.
+STALL_REPEATS = 2
 
 
 class Recorder:
@@ -723,13 +725,17 @@ def run_protocol(specs: list[RunSpec], cfg: RunnerConfig, progress: Progress | N
                       file=sys.stderr, flush=True)
                 r = ex.run(spec, keep_trace=want)
                 r.retried = what
-            elif r.stalls:
+            else:
                 # The machine starved the processes (other load): simulated time ran on while they
-                # stood still, so this run measures the machine, not the task. Repeat it once.
-                why = f"stalled ({r.stalls} robot-state gaps, longest {r.max_gap_s:.2f} s)"
-                print(f"t2h experiment: {spec.label} {why}; repeating the run", file=sys.stderr, flush=True)
-                r = ex.run(spec, keep_trace=want)
-                r.retried = why
+                # stood still, so such a run measures the machine, not the task. Repeat it (twice at
+                # most; a run still stalled then is kept and says so).
+                for _ in range(STALL_REPEATS):
+                    if not r.stalls:
+                        break
+                    why = f"stalled ({r.stalls} robot-state gaps, longest {r.max_gap_s:.2f} s)"
+                    print(f"t2h experiment: {spec.label} {why}; repeating the run", file=sys.stderr, flush=True)
+                    r = ex.run(spec, keep_trace=want)
+                    r.retried = why
             if want and r.success:
                 traced.add(key)
             results.append(r)
