@@ -365,3 +365,20 @@ def test_replay_picks_its_sensor(tmp_path):
     other = ReplayDriver("right", Clock(speed=10.0), path=tmp_path / "single", loop=False)
     other.open()
     assert np.array_equal(other.read(1.0).image, single["left"][0])
+
+
+def test_sim_gel_renders_an_imprint_slid_to_any_position_including_the_edges():
+    """An object sliding off the gel ends as a 1-px sliver at the border: it must render, not raise."""
+    from schemas.messages import Header, SimContact
+    from services.sensor.drivers.sim import SimGel
+    gel = SimGel(320, 240, seed=3)
+    base = gel.render(None)
+    h = Header(seq=0, stamp_ns=0, source="test")
+    seen_imprint = 0
+    for shape in ("sphere", "cylinder", "box"):
+        for sx in [i * 0.0001 for i in range(-300, 301)]:  # -30 mm .. +30 mm, 0.1 mm steps (sub-pixel)
+            c = SimContact(header=h, sensor_id="left", depth_m=0.001, radius_m=0.006, shape=shape, shift_m=(sx, sx / 2))
+            img = gel.render(c)
+            assert img.shape == (240, 320, 3) and img.dtype == base.dtype
+            seen_imprint += int(np.abs(img.astype(int) - base.astype(int)).max() > 30)
+    assert seen_imprint > 300  # where it is on the gel, the imprint shows

@@ -97,7 +97,7 @@ class SimGel:
         pad = 4
         x0, x1 = int(max(0, cx - hx - pad)), int(min(self.width, cx + hx + pad + 1))
         y0, y1 = int(max(0, cy - hy - pad)), int(min(self.height, cy + hy + pad + 1))
-        if x1 <= x0 or y1 <= y0:
+        if x1 - x0 < 2 or y1 - y0 < 2:  # off the gel (or a 1-px sliver at its edge: nothing to shade)
             return None
         y, x = np.mgrid[y0:y1, x0:x1].astype(np.float32)
         dx, dy = x - cx, y - cy
