@@ -249,9 +249,39 @@ class Service:
         return self._stop.is_set()
 
     # ---- lifecycle -------------------------------------------------------------------------
+    def _open_session(self) -> zenoh.Session:
+        """Open the session on a helper thread: a client waits for its router as long as it takes,
+        but the process must still answer SIGINT/SIGTERM meanwhile and say what it waits for."""
+        zc = self.settings.zenoh
+        box: dict = {}
+
+        def target() -> None:
+            try:
+                box["session"] = open_session(zc)
+            except BaseException as exc:  # handed to the caller
+                box["error"] = exc
+
+        t = threading.Thread(target=target, name=f"{self.name}-open", daemon=True)
+        t.start()
+        t0 = time.monotonic()
+        warned = False
+        while t.is_alive():
+            t.join(0.1)
+            if self._stop.is_set():
+                raise StartAborted(f"stopped while waiting for a Zenoh router at {', '.join(zc.connect)}")
+            if not warned and time.monotonic() - t0 > 2.0:
+                warned = True
+                self.log.warning("%s: waiting for a Zenoh router at %s (is `t2h router` running there?)",
+                                 self.name, ", ".join(zc.connect) or "(no endpoint)")
+        if "error" in box:
+            raise box["error"]
+        if warned:
+            self.log.info("%s: connected after %.1f s", self.name, time.monotonic() - t0)
+        return box["session"]
+
     def start(self) -> "Service":
         if self.session is None:
-            self.session = open_session(self.settings.zenoh)
+            self.session = self._open_session()
         self.log.info("starting %s/%s with %s", self.name, self.instance, dump(self.settings))
         self._token = self.session.liveliness().declare_token(keys.alive(self.robot, self.name.replace("-", "_"), self.instance))
         self._health = self.publisher(keys.health(self.robot, self.name.replace("-", "_"), self.instance), keys.HEALTH)
@@ -350,6 +380,9 @@ class Service:
         signal.signal(signal.SIGTERM, _on_signal)
         try:
             self.start()
+        except StartAborted as exc:
+            self.log.info("%s", exc)
+            return 0
         except (ValueError, OSError, RuntimeError) as exc:
             self.log.error("%s could not start: %s", self.name, exc)
             return 2
@@ -358,6 +391,10 @@ class Service:
         self.stop()
         self.log.info("%s stopped", self.name)
         return 1 if self.error else 0
+
+
+class StartAborted(RuntimeError):
+    """SIGINT/SIGTERM arrived before the service had started (e.g. while waiting for its router)."""
 
 
 def run_in_thread(fn: Callable[[], Any], name: str) -> threading.Thread:
