@@ -215,9 +215,15 @@ def test_stale_sensor_counts_zero_then_all_stale_gives_zero(haptics, sources, zs
 def test_garbage_on_every_input_does_not_stop_the_service(haptics, sources, zsession):
     fb = Collector(zsession, keys.haptic_feedback(ROBOT), HapticFeedback)
     wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors, what="fresh frames")
+    assert calibrate_by_query(zsession).state == "calibrated"
+    for s in sources.values():
+        s.press(0.0008)
+    wait_until(lambda: fb.last().amplitude > 0.5, what="pressed")
+    time.sleep(0.5)
+    before = fb.last().p
     junk = [b"", b"\x00", b"\xff" * 64, b"garbage", np.random.default_rng(0).bytes(5000),
             TactileFrame(header=Header(seq=0, stamp_ns=1, source="x"), sensor_id="left", height=2, width=2,
-                         data=bytes(12)).encode(),  # valid type, wrong key purpose (calibrate)
+                         data=bytes(12)).encode(),  # a valid frame of another size: rejected, not adopted
             TactileFrame(header=Header(seq=0, stamp_ns=1, source="x"), sensor_id="left", height=4, width=4,
                          encoding="jpeg", data=b"\xff\xd8not really").encode()]
     targets = [keys.tactile_frame(ROBOT, "left"), keys.tactile_frame(ROBOT, "right"), keys.calibrate(ROBOT)]
@@ -226,13 +232,29 @@ def test_garbage_on_every_input_does_not_stop_the_service(haptics, sources, zses
         for j in junk:
             pub.put(j)
         pub.undeclare()
+    # frames are latest-value inputs: keep a stray publisher of another size going for a while
+    stray = zsession.declare_publisher(keys.tactile_frame(ROBOT, "left"))
+    for _ in range(60):
+        stray.put(junk[5])
+        time.sleep(0.01)
+    stray.undeclare()
     # queries with garbage payloads get an error reply, not a crash
     replies = list(zsession.get(keys.calibrate(ROBOT), payload=b"\x01\x02junk", timeout=5))
     assert replies and replies[0].err is not None
     wait_until(lambda: haptics.counters.get("decode_errors") >= 10, what="decode errors counted")
+    wait_until(lambda: "left:wrong_shape" in haptics.health_message().flags, what="wrong-shape frames flagged")
+    assert haptics.health_message().counters["left_shape_rejects"] >= 1
     n = len(fb.items)
     wait_until(lambda: len(fb.items) > n + 20, what="feedback continues")
-    assert calibrate_by_query(zsession).state == "calibrated"  # and it still works
+    # nothing was lost: still calibrated, both sensors live, the same feedback for the same press
+    after = fb.since(time.monotonic() - 0.3)
+    assert after and all(m.state == "active" and not m.stale_sensors for m in after)
+    assert after[-1].p == pytest.approx(before, rel=0.2)
+    assert haptics.cal_state == "calibrated" and all(t.detector is not None for t in haptics.tracks)
+    for s in sources.values():
+        s.press(0.0)
+    wait_until(lambda: fb.last().amplitude < 0.05, what="released")
+    assert calibrate_by_query(zsession).state == "calibrated"  # and it still recalibrates
     assert haptics.error is None and not haptics.stopping()
     fb.close()
 

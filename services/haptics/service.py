@@ -42,6 +42,8 @@ class SensorTrack:
     shape: tuple | None = None
     frames: int = 0
     errors: int = 0
+    shape_rejects: int = 0
+    last_reject_wall: float | None = None
     flags: list[str] = field(default_factory=list)
 
 
@@ -89,6 +91,7 @@ class HapticsService(Service):
             if t.sensor_id in targets:
                 t.calibration = Calibration(self.cfg.n_reference, self.cfg.k_noise, self.cfg.c, self.cfg.compat)
                 t.last_cal_frame_wall = now
+                t.shape = None  # a recalibration adopts the size of the frames that arrive now
         self.cal_state = "calibrating"
         self.cal_message = f"calibration {self.cal_id} ({reason}): keep the sensors untouched"
         self.log.info("calibration %d started for %s (%s)", self.cal_id, targets, reason)
@@ -193,13 +196,21 @@ class HapticsService(Service):
                 except DecodeError as exc:
                     self.decode_error(rec.key, exc)
                     continue
+                if t.shape is not None and img.shape != t.shape:
+                    # Not the frames this sensor was calibrated on (a second sensor process at another
+                    # resolution, a stray publisher): rejected and counted; the calibration stays, and if
+                    # only such frames arrive the sensor goes stale (p = 0, flagged). A deliberate change
+                    # of resolution needs a recalibration, which adopts the new size.
+                    t.shape_rejects += 1
+                    t.last_reject_wall = rec.recv_wall
+                    if t.shape_rejects in (1, 10, 100) or t.shape_rejects % 1000 == 0:
+                        self.log.error("sensor %s: frame of shape %s rejected (calibrated on %s; %d so far); "
+                                       "recalibrate if the resolution changed on purpose",
+                                       t.sensor_id, img.shape, t.shape, t.shape_rejects)
+                    continue
                 gap = t.last_frame_wall is not None and self.clock.age_s(t.last_frame_wall) > t.inp.max_age_s
                 t.last_frame_wall = rec.recv_wall
                 t.frames += 1
-                if t.shape is not None and img.shape != t.shape and (t.detector or t.calibration):
-                    self.log.error("sensor %s: frame shape changed %s -> %s; recalibrate", t.sensor_id, t.shape, img.shape)
-                    t.detector, t.calibration, t.eta = None, None, None
-                    t.errors += 1
                 t.shape = img.shape
                 if t.calibration is not None:
                     t.calibration.add(img)
@@ -292,12 +303,15 @@ class HapticsService(Service):
                 flags.append(f"{t.sensor_id}:no_frames")
             elif self.clock.age_s(t.last_frame_wall) > t.inp.max_age_s:
                 flags.append(f"{t.sensor_id}:stale")
+            if t.last_reject_wall is not None and self.clock.age_s(t.last_reject_wall) < 5.0:
+                flags.append(f"{t.sensor_id}:wrong_shape")
         return flags
 
     def health_extra(self):
         c = {"feedback_out": self.feedback_count}
         for t in self.tracks:
             c[f"{t.sensor_id}_frames"] = t.frames
+            c[f"{t.sensor_id}_shape_rejects"] = t.shape_rejects
         return c, {}
 
 
