@@ -7,6 +7,7 @@ typo in a key, an option or a service name fails here instead of on the lab mach
 """
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -79,8 +80,13 @@ def test_every_container_command_is_valid(overlays):
             pytest.fail("compose.sim.yaml starts `t2h world`, which does not exist")
         r = print_config(command, spec.get("environment") or {})
         assert r.returncode == 0, f"{name}: {' '.join(command)}\n{r.stderr}"
-        if name != "router":
-            assert '"tcp/router:7447"' in r.stdout or "127.0.0.1" in r.stdout, f"{name} does not reach the router"
+        cfg = json.loads(r.stdout)
+        if name == "router":
+            assert cfg["router"]["listen"] and cfg["router"]["listen"][0].endswith(":7447")
+        elif spec.get("network_mode") == "host":  # outside compose's network: the host's published port
+            assert cfg["zenoh"]["connect"] == [f"tcp/127.0.0.1:{dotenv()['ZENOH_PORT']}"], name
+        else:
+            assert cfg["zenoh"]["connect"] == ["tcp/router:7447"], f"{name} does not reach the router"
 
 
 def test_healthchecks_use_existing_service_names():
