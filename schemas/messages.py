@@ -81,6 +81,8 @@ class SensorContact(Message):
     calibrated: bool
     eta: Unit | None = Field(default=None, description="noise threshold of this sensor, [0,1]")
     stale: bool = False
+    c: int = Field(default=2, ge=1, le=16, description="binary images multiplied in V (haptics.c)")
+    compat: Literal["paper", "authors-code"] = Field(default="paper", description="detector variant (haptics.compat)")
 
 
 class HapticFeedback(Message):

@@ -166,3 +166,30 @@ def test_max_slips_cap(fingers):
         pa.tightening_timeout()
         feed(pa, fingers, 11)
     assert count == 2 and pa.state == "idle"
+
+
+def test_slip_detector_uses_the_haptics_c_and_compat(fingers):
+    pa = SlipPrevention(SENSORS, AutonomyParams(c=2))
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    pa.on_inputs(fresh=True, allowed=True, grasp_id=1, why_stale="test")
+    for s in SENSORS:
+        pa.on_contact(s, 0.2, fingers.eta[s], c=3, compat="authors-code")
+    for _ in range(12):
+        for s in SENSORS:
+            pa.on_frame(s, fingers.frame(s), 0, 0.02)
+    assert pa.state == "monitoring"
+    assert all(st.detector.c == 3 and st.detector.compat == "authors-code" for st in pa.s.values())
+
+
+def test_zeta_reaching_one_ends_monitoring_and_says_so(fingers):
+    pa = SlipPrevention(SENSORS, AutonomyParams(eps_t=0.3))  # zeta: 0.3, 0.6, then 1.2 after two slips
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    feed(pa, fingers, 12, touch={"left": 0.5, "right": 0.5})
+    assert pa.state == "monitoring"
+    pa.slip_count = 2  # as if two slips were handled in this grasp
+    feed(pa, fingers, 1, touch={"left": 0.5, "right": 0.5})
+    assert pa.state == "idle" and "no further slip is detectable" in pa.message
+    feed(pa, fingers, 20, touch={"left": 0.5, "right": 0.5})
+    assert pa.state == "idle"  # not re-armed until the next grasp
+    feed(pa, fingers, 1, touch={"left": 0.5, "right": 0.5}, grasp_id=2)
+    assert pa.state == "referencing" and pa.slip_count == 0

@@ -241,7 +241,8 @@ def test_garbage_on_every_input_does_not_stop_the_service(haptics, sources, zses
     # queries with garbage payloads get an error reply, not a crash
     replies = list(zsession.get(keys.calibrate(ROBOT), payload=b"\x01\x02junk", timeout=5))
     assert replies and replies[0].err is not None
-    wait_until(lambda: haptics.counters.get("decode_errors") >= 10, what="decode errors counted")
+    # the calibrate key is a FIFO (all 7 arrive); frame keys are latest-value (junk may be overwritten)
+    wait_until(lambda: haptics.counters.get("decode_errors") >= 7, what="decode errors counted")
     wait_until(lambda: "left:wrong_shape" in haptics.health_message().flags, what="wrong-shape frames flagged")
     assert haptics.health_message().counters["left_shape_rejects"] >= 1
     n = len(fb.items)

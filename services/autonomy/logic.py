@@ -48,6 +48,8 @@ class Slip:
 @dataclass
 class SensorSlipState:
     eta: float | None = None
+    c: int | None = None  # the haptics service's c and compat for this eta (None: the autonomy's own c)
+    compat: str = "paper"
     touch_p: float = 0.0
     acc: ReferenceAccumulator | None = None
     detector: VariationDetector | None = None
@@ -123,14 +125,18 @@ class SlipPrevention:
                 self._deactivate("idle", f"new grasp {grasp_id}")
             self.grasp_id = grasp_id
 
-    def on_contact(self, sensor_id: str, p: float, eta: float | None) -> None:
-        """The haptics service's p^s (against the background) and eta^s for one sensor."""
+    def on_contact(self, sensor_id: str, p: float, eta: float | None, c: int | None = None,
+                   compat: str | None = None) -> None:
+        """The haptics service's p^s (against the background) and eta^s for one sensor, with the c and
+        compat that eta was computed with (so the slip detector is exactly the haptics detector)."""
         st = self.s.get(sensor_id)
         if st is None:
             return
         st.touch_p = p
         if eta is not None:
             st.eta = eta
+            st.c = c
+            st.compat = compat or "paper"
         if self.active and all(x.touch_p <= self.params.eps_t for x in self.s.values()):
             self._deactivate("idle", "contact lost on both sensors; waiting for the next grasp")
             return
@@ -165,7 +171,7 @@ class SlipPrevention:
             return None
         if self.state == "referencing" and st.acc is not None and st.detector is None:
             if st.acc.add(image):
-                det = VariationDetector(c=self.params.c)
+                det = VariationDetector(c=st.c or self.params.c, compat=st.compat)
                 det.set_eta(st.eta)
                 det.set_reference(st.acc)
                 st.detector = det
@@ -174,6 +180,13 @@ class SlipPrevention:
                 self.message = f"monitoring (#slip={self.slip_count}, zeta={self.zeta:.3f})"
             return None
         if self.state != "monitoring" or st.detector is None:
+            return None
+        if (2 ** self.slip_count) * self.params.eps_t >= 1.0:
+            # p_bar is a fraction of pixels: once zeta reaches 1 no further slip can be detected. Say so
+            # instead of monitoring silently (with eps_t = 0.01 this is after 7 slips).
+            self._gave_up_grasp = self.grasp_id
+            self._deactivate("idle", f"zeta = 2^{self.slip_count} * eps_t >= 1 after {self.slip_count} slips: no "
+                                     "further slip is detectable; idle until the next grasp")
             return None
         st.p_bar = st.detector.step(image)
         zeta = self.zeta

@@ -34,7 +34,8 @@ class AutonomyConfig(Frozen):
     n_reference: int = Field(10, ge=1, le=85, description="frames in each slippage reference [frames] (paper: N=10)")
     c: int = Field(2, ge=1, le=16, description="consecutive binary images in V [frames] (paper: c=2)")
     delta_s_m: float = Field(0.001, gt=0, le=0.01, description="grasp tightening per slip [m] (paper: 0.001)")
-    max_slips: int = Field(10, ge=1, description="give up after this many slips in one grasp (safety cap)")
+    max_slips: int = Field(10, ge=1, description="give up after this many slips in one grasp (safety cap; with "
+                           "eps_t = 0.01, zeta = 2^#slip * eps_t reaches 1 after 7 slips, which ends monitoring first)")
     input: str = Field("raw", pattern="^(raw|jpeg)$", description="tactile stream: raw or jpeg")
     frame_max_age_ms: float = Field(100.0, gt=0, description="tactile frames older than this are stale [ms]")
     contact_max_age_ms: float = Field(150.0, gt=0, description="haptics contact older than this is stale [ms]")
@@ -134,7 +135,7 @@ class AutonomyService(Service):
         robot = self.robot_in.fresh()
         for s, inp in self.contacts.items():
             for rec in inp.take():
-                self.logic.on_contact(s, rec.msg.p, rec.msg.eta)
+                self.logic.on_contact(s, rec.msg.p, rec.msg.eta, rec.msg.c, rec.msg.compat)
         fresh, why = self.freshness()
         self.logic.on_inputs(fresh=fresh, allowed=bool(robot and robot.msg.autonomy_allowed),
                              grasp_id=robot.msg.grasp_id if robot else self.logic.grasp_id, why_stale=why)

@@ -230,7 +230,8 @@ class HapticsService(Service):
                 out = self.out_contact.get(t.sensor_id)
                 if out is not None:
                     out.put(SensorContact(header=out.header(msg.header.stamp_ns), sensor_id=t.sensor_id, p=t.p,
-                                          calibrated=True, eta=t.eta, stale=False))
+                                          calibrated=True, eta=t.eta, stale=False, c=self.cfg.c,
+                                          compat=self.cfg.compat))
         return new
 
     def feedback_message(self) -> HapticFeedback:
