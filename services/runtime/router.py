@@ -24,7 +24,9 @@ class RouterConfig(Frozen):
     (client mode, ``connect = ["tcp/router:7447"]``), so the router has its own section and ignores
     the shared mode and connect (a router told to connect to itself would loop)."""
 
-    listen: list[str] = Field(default_factory=lambda: ["tcp/0.0.0.0:7447"], description="endpoints to listen on")
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description=(
+        "endpoints to listen on; loopback by default: the bus carries E-stop resets and robot commands, so "
+        "opening it to the LAN (tcp/0.0.0.0:7447) is a deliberate choice"))
     connect: list[str] = Field(default_factory=list, description="other routers to connect to (WAN: the other site)")
     config_file: str | None = Field(None, description="a zenoh JSON5 config file applied first (TLS, auth, ACL)")
     multicast: bool = Field(False, description="multicast scouting; off unless asked for")
