@@ -244,3 +244,28 @@ def test_autonomy_process_publishes_state_and_stops_cleanly(router, zsession, tm
         state.close(), health.close()
     assert rc == 0, proc.output()
     assert "autonomy stopped" in proc.output()
+
+
+def test_autonomy_control_commands(router, make_settings):
+    import subprocess
+    import sys
+    from .util import ROOT
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "services.cli", "autonomy", *args, "--set",
+                               f'zenoh.connect=["{router}"]'], cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+    svc = AutonomyService(make_settings(AutonomySettings, "autonomy.enabled=false")).start()
+    try:
+        st = cli("status")
+        assert st.returncode == 0 and st.stdout.startswith("autonomy: disabled"), st.stdout + st.stderr
+        on = cli("enable")
+        assert on.returncode == 0 and on.stdout.startswith("autonomy: enabled") and svc.logic.enabled
+        off = cli("disable")
+        assert off.returncode == 0 and off.stdout.startswith("autonomy: disabled") and not svc.logic.enabled
+        tog = cli("toggle")
+        assert tog.returncode == 0 and svc.logic.enabled
+    finally:
+        svc.stop()
+    gone = cli("status", "--timeout", "1")
+    assert gone.returncode == 1 and "no autonomy service answered" in gone.stderr

@@ -17,7 +17,7 @@ from pydantic import Field
 
 from schemas import keys
 from schemas.codec import DecodeError, decode
-from schemas.messages import (AutonomyEnable, AutonomyState, GraspTighten, RobotState, SensorContact, SlipEvent,
+from schemas.messages import (AutonomyEnable, AutonomyState, GraspTighten, Header, RobotState, SensorContact, SlipEvent,
                               TactileFrame)
 from services.runtime.cli import run_service
 from services.runtime.config import Frozen, ServiceSettings
@@ -194,6 +194,52 @@ class AutonomyService(Service):
         return {"slips_total": self.slips_total}, {}
 
 
+def control_main(action: str, argv: list[str]) -> int:
+    """``t2h autonomy enable|disable|toggle|status``: ask the running autonomy service (a Zenoh query)."""
+    import argparse
+    import sys
+
+    from services.runtime.config import ConfigError, ServiceSettings, load_settings
+    from services.runtime.service import open_tool_session
+
+    p = argparse.ArgumentParser(prog=f"t2h autonomy {action}",
+                                description=f"{action} the slip-prevention autonomy of a running `t2h autonomy`")
+    p.add_argument("--config")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--timeout", type=float, default=3.0, help="query timeout [s]")
+    args = p.parse_args(argv)
+    try:
+        settings = load_settings(ServiceSettings, args.config, args.overrides)
+    except ConfigError as exc:
+        print(f"t2h autonomy {action}: {exc}", file=sys.stderr)
+        return 2
+    payload = b"" if action == "status" else AutonomyEnable(
+        header=Header(seq=0, stamp_ns=time.time_ns(), source="t2h_autonomy_cli"), action=action).encode()
+    try:
+        session = open_tool_session(settings.zenoh, args.timeout)
+    except Exception as exc:  # zenoh's ZError when no router answers
+        print(f"t2h autonomy {action}: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}",
+              file=sys.stderr)
+        return 1
+    with session:
+        replies = list(session.get(keys.autonomy_enable(settings.robot), payload=payload, timeout=args.timeout))
+    for r in replies:
+        if r.ok is not None:
+            st = decode(r.ok.payload.to_bytes(), AutonomyState)
+            print(f"autonomy: {'enabled' if st.enabled else 'disabled'}, state {st.state}, #slip {st.slip_count}, "
+                  f"zeta {st.zeta:.3f}, grasp {st.grasp_id}; {st.message}")
+            if action == "status":
+                return 0
+            return 0 if st.enabled == (action == "enable") or action == "toggle" else 1
+    print(f"t2h autonomy {action}: no autonomy service answered (robot {settings.robot!r})", file=sys.stderr)
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run_service("t2h autonomy", "Slip-prevention partial autonomy (Algorithm 3 of the paper).",
+    import sys
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("enable", "disable", "toggle", "status"):
+        return control_main(argv[0], argv[1:])
+    return run_service("t2h autonomy", "Slip-prevention partial autonomy (Algorithm 3 of the paper). "
+                       "`t2h autonomy enable|disable|toggle|status` controls a running one.",
                        AutonomySettings, AutonomyService, "autonomy", argv)
