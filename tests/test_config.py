@@ -93,3 +93,18 @@ def test_speed_without_shared_epoch_is_refused():
         ClockConfig(speed=4.0)
     assert ClockConfig(speed=4.0, epoch_ns=1_700_000_000_000_000_000).speed == 4.0
     assert ClockConfig().speed == 1.0
+
+
+@pytest.mark.parametrize("cmd", ["router", "sensor", "haptics", "autonomy", "commander", "quest-bridge", "world",
+                                 "operator", "press"])
+def test_every_option_of_every_service_is_described(cmd):
+    from services.cli import COMMANDS
+    assert cmd in COMMANDS
+    out = subprocess.run([sys.executable, "-m", "services.cli", cmd, "--help"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    options = [line for line in out.stdout.splitlines() if line.startswith("  ") and ("  (" in line)
+               and (" = " in line or "(table per id)" in line)]
+    assert len(options) >= 10, out.stdout  # the shared options alone are more
+    bare = [line.strip() for line in options if line.endswith(")  ")]  # "(type)" with an empty description
+    assert not bare, f"{cmd}: options without a description: {bare}"

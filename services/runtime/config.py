@@ -169,6 +169,13 @@ def describe(model: type[BaseModel], prefix: str = "") -> list[str]:
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             lines.extend(describe(ann, prefix=key + "."))
             continue
+        args = typing.get_args(ann)
+        if typing.get_origin(ann) is dict and len(args) == 2 and isinstance(args[1], type) \
+                and issubclass(args[1], BaseModel):
+            # a table keyed by id (e.g. sensor.per_sensor.<id>): list the fields one entry may set
+            lines.append(f"  {key}.<id>  (table per id)  {info.description or ''}")
+            lines.extend(describe(args[1], prefix=key + ".<id>."))
+            continue
         default = info.get_default(call_default_factory=True)
         lines.append(f"  {key} = {json.dumps(default, default=str)}  ({_type_name(ann)})  {info.description or ''}")
     return lines

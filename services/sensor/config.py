@@ -14,15 +14,15 @@ RESOLUTIONS = {"QVGA": (320, 240), "VGA": (640, 480)}
 class SensorOverride(Frozen):
     """Per-sensor settings; anything left out comes from the ``[sensor]`` defaults."""
 
-    driver: Driver | None = None
+    driver: Driver | None = Field(None, description="this sensor's driver (default: sensor.driver)")
     serial: str | None = Field(None, description="DIGIT serial number (udev ID_SERIAL_SHORT), e.g. D20001")
     device: str | None = Field(None, description="V4L2 device path, e.g. /dev/video2")
-    resolution: Literal["QVGA", "VGA"] | None = None
-    fps: float | None = Field(None, gt=0, le=240)
-    crop_left_px: int | None = Field(None, ge=0)
-    resize: tuple[int, int] | None = None
+    resolution: Literal["QVGA", "VGA"] | None = Field(None, description="DIGIT mode (default: sensor.resolution)")
+    fps: float | None = Field(None, gt=0, le=240, description="frame rate [Hz] (default: sensor.fps)")
+    crop_left_px: int | None = Field(None, ge=0, description="columns cut from the left [px] (default: sensor.crop_left_px)")
+    resize: tuple[int, int] | None = Field(None, description="uvc: resize to (width, height) [px]")
     path: str | None = Field(None, description="replay: recorded folder")
-    seed: int | None = None
+    seed: int | None = Field(None, description="sim: this gel's seed (default: sensor.sim_seed + index)")
 
 
 class SensorConfig(Frozen):
