@@ -194,6 +194,8 @@ class ControllerState(Message):
     position_m: Vec3 | None = None
     orientation_xyzw: Quat | None = None
     app: str = Field(default="", max_length=64, description="which app / transport produced it")
+    session: int = Field(default=0, ge=0, description="which connection of that app: changes when another app "
+                         "takes the controls (the commander then requires the deadman to be pressed again)")
 
 
 class OperatorCommand(Message):

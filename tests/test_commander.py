@@ -565,3 +565,26 @@ def test_process_sigterm_while_moving_publishes_stopped(router, zsession, tmp_pa
     assert last.mode == "stopped" and last.linear_mps == (0.0, 0.0, 0.0) and last.gripper_speed_mps == 0.0
     c = cmds.last()
     assert c.linear_mps == (0.0, 0.0, 0.0) and not c.deadman and c.gripper == "stop"
+
+
+def test_another_app_taking_the_controls_must_press_the_deadman_again(commander_factory, zsession):
+    svc = commander_factory()
+    watch = states(zsession)
+    op = Operator(zsession)
+    try:
+        op.set(session=1)
+        arm_deadman(op, watch, linear_mps=(0.03, 0.0, 0.0))
+        wait_until(lambda: abs(watch.last().linear_mps[0]) > 0.02, timeout=10, what="moving along +x")
+        # a second headset connects and the bridge hands it the controls: it holds A too
+        op.set(session=2)
+        wait_until(lambda: watch.last().mode != "teleop" or not any(watch.last().linear_mps), timeout=10,
+                   what="the arm stopping after the takeover")
+        wait_until(lambda: all(abs(v) < 1e-9 for v in watch.last().linear_mps), timeout=10, what="zero twist")
+        time.sleep(0.3)
+        assert all(abs(v) < 1e-9 for v in watch.last().linear_mps)  # held A is not enough
+        assert svc.stats["source_changes"] == 1
+        arm_deadman(op, watch, linear_mps=(0.03, 0.0, 0.0))  # released, then pressed again: it moves
+        wait_until(lambda: abs(watch.last().linear_mps[0]) > 0.02, timeout=10, what="moving again")
+    finally:
+        op.close()
+        watch.close()

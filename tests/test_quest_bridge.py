@@ -274,6 +274,8 @@ def test_newest_app_owns_the_controls(bridges, states):
     window = wait_until(lambda: len(states["right"].since(t)) >= 60 and states["right"].since(t), WAIT,
                         what="a window of states")
     assert {m.index_trigger for m in window} == {0.75}, "only the newest app drives"
+    first_session = {m.session for _, m in states["right"].items if m.index_trigger == 0.25}
+    assert len(first_session) == 1 and {m.session for m in window}.isdisjoint(first_session)  # a new session id
     newer.close()
     wait_until(lambda: [m for m in states["right"].since(time.monotonic() - 0.2) if m.index_trigger == 0.25], WAIT,
                what="the first app takes over when the newest leaves")

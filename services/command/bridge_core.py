@@ -18,6 +18,8 @@ Two jobs, with no sockets, no Zenoh and no clock of its own (callers pass ``now_
 """
 from __future__ import annotations
 
+import zlib
+
 import math
 import re
 from dataclasses import dataclass, field
@@ -176,6 +178,13 @@ class _HandState:
                 "app": app[:64]}
 
 
+def _session_id(client: Hashable) -> int:
+    """A non-negative int naming the connection (``ControllerState.session``)."""
+    if isinstance(client, int) and client >= 0:
+        return client
+    return zlib.crc32(repr(client).encode())
+
+
 # --------------------------------------------------------------------------------------------
 # Haptics in
 # --------------------------------------------------------------------------------------------
@@ -308,7 +317,7 @@ class BridgeCore:
             st = c.hands.setdefault(u.hand, _HandState())
             st.merge(u, amap)
             if u.publish and client in self._owners:
-                out.append(st.fields(u.hand, c.app or app))
+                out.append(dict(st.fields(u.hand, c.app or app), session=_session_id(c.id)))
         return out
 
     # ---- haptics ----------------------------------------------------------------------------

@@ -129,7 +129,9 @@ class CommanderService(Service):
         self.decision = Decision()
         self.mode = "idle"
         self.message = ""
-        self.stats = {"state_out": 0, "calibrations_requested": 0, "autonomy_toggles": 0, "estop_queries": 0}
+        self.stats = {"state_out": 0, "calibrations_requested": 0, "autonomy_toggles": 0, "estop_queries": 0,
+                      "source_changes": 0}
+        self._sources: dict[str, tuple] = {}  # hand -> (header.source, app, session) of the last sample
         if cfg.safety.estop_on_start:
             self.message = "E-stop latched at start (estop_on_start): reset it to move"
 
@@ -186,6 +188,16 @@ class CommanderService(Service):
         changed = False
         for hand, inp in self.ctl.items():
             for rec in inp.take():
+                ident = (rec.msg.header.source, rec.msg.app, rec.msg.session)
+                prev = self._sources.get(hand)
+                self._sources[hand] = ident
+                if prev is not None and prev != ident:
+                    # Another app (or a reconnected one) took over this hand: whatever it holds must be
+                    # pressed again before it moves the robot, as after a watchdog stop.
+                    self.mapping.reset(require_release=True)
+                    self.stats["source_changes"] += 1
+                    self.log.warning("%s controller now from %s/%s#%d (was %s/%s#%d): press the deadman again",
+                                     hand, ident[0], ident[1], ident[2], prev[0], prev[1], prev[2])
                 out = self.mapping.step(rec.msg)
                 for ev in out.events:
                     self._on_event(ev)
