@@ -588,3 +588,30 @@ def test_another_app_taking_the_controls_must_press_the_deadman_again(commander_
     finally:
         op.close()
         watch.close()
+
+
+def test_old_stamped_samples_count_as_missing_when_stamp_checking_is_on(commander_factory, zsession):
+    svc = commander_factory("commander.safety.max_command_stamp_age_ms=200", "commander.safety.watchdog_timeout_ms=300")
+    watch = states(zsession)
+    pub = zsession.declare_publisher(keys.controller_state(ROBOT, "right"), **keys.CONTROL.publisher_kwargs())
+
+    def send(n, lag_s, a):
+        for i in range(n):
+            msg = ControllerState(header=Header(seq=i, stamp_ns=time.time_ns() - int(lag_s * 1e9), source="wan"),
+                                  hand="right", button_a=a, linear_mps=(0.03, 0.0, 0.0) if a else (0.0, 0.0, 0.0))
+            pub.put(msg.encode())
+            time.sleep(0.01)
+
+    try:
+        wait_until(lambda: watch.last() is not None, what="robot state")
+        send(50, 1.0, False)
+        send(100, 1.0, True)  # a burst of 1 s old samples, as after a WAN stall: not commands
+        assert svc.stats["old_samples_dropped"] >= 140
+        assert watch.last().mode in ("idle", "watchdog") and all(abs(v) < 1e-9 for v in watch.last().linear_mps)
+        send(30, 0.0, False)
+        send(60, 0.0, True)  # fresh samples drive as usual
+        wait_until(lambda: watch.last().mode == "teleop" and watch.last().linear_mps[0] > 0.02, timeout=10,
+                   what="teleop with fresh samples")
+    finally:
+        pub.undeclare()
+        watch.close()

@@ -43,6 +43,10 @@ class SafetyConfig(Frozen):
     rearm_after_watchdog: bool = Field(
         True, description="after a watchdog stop, held controls must be released and pressed again")
     estop_on_start: bool = Field(False, description="start with the E-stop latched (reset it to move)")
+    max_command_stamp_age_ms: float = Field(
+        0.0, ge=0, description="drop controller samples whose acquisition stamp is older than this [ms]; 0 = off. "
+        "Needs the bridge's and the commander's clocks in sync (chrony/PTP): after a WAN stall, a burst of "
+        "old samples then counts as missing (watchdog), not as fresh commands")
 
     @model_validator(mode="after")
     def _box(self) -> "SafetyConfig":

@@ -130,7 +130,8 @@ class CommanderService(Service):
         self.mode = "idle"
         self.message = ""
         self.stats = {"state_out": 0, "calibrations_requested": 0, "autonomy_toggles": 0, "estop_queries": 0,
-                      "source_changes": 0}
+                      "source_changes": 0, "old_samples_dropped": 0}
+        self._accepted_wall: dict[str, float] = {}  # hand -> time.monotonic() of the last accepted sample
         self._sources: dict[str, tuple] = {}  # hand -> (header.source, app, session) of the last sample
         if cfg.safety.estop_on_start:
             self.message = "E-stop latched at start (estop_on_start): reset it to move"
@@ -141,6 +142,9 @@ class CommanderService(Service):
         command = self._read_operator()
         ctl = self.ctl[self.cfg.mapping.hand]
         age = ctl.age_s()
+        if self.cfg.safety.max_command_stamp_age_ms > 0:  # the watchdog counts only accepted samples
+            acc = self._accepted_wall.get(self.cfg.mapping.hand)
+            age = None if acc is None else self.clock.age_s(acc)
         fresh = age is not None and age <= self.watchdog_s
         tightens = [rec.msg for rec in self.tighten_in.take()]
         if self.object_in is not None:
@@ -188,6 +192,13 @@ class CommanderService(Service):
         changed = False
         for hand, inp in self.ctl.items():
             for rec in inp.take():
+                max_stamp_ms = self.cfg.safety.max_command_stamp_age_ms
+                if max_stamp_ms > 0:
+                    stamp_age_ms = (self.clock.now_ns() - rec.msg.header.stamp_ns) / 1e6
+                    if stamp_age_ms > max_stamp_ms:
+                        self.stats["old_samples_dropped"] += 1
+                        continue
+                self._accepted_wall[hand] = rec.recv_wall
                 ident = (rec.msg.header.source, rec.msg.app, rec.msg.session)
                 prev = self._sources.get(hand)
                 self._sources[hand] = ident
