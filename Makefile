@@ -36,7 +36,7 @@ bench: $(STAMP)
 	$(BIN)/t2h bench
 
 docs: $(STAMP)
-	$(BIN)/t2h keys > docs/keys-table.md
+	$(BIN)/t2h keys   # the key table; docs/keys.md holds it (tests/test_schemas.py checks it is current)
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
