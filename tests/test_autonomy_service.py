@@ -15,7 +15,7 @@ from services.autonomy.service import AutonomyService, AutonomySettings
 from services.haptics.detector import Calibration
 from services.sensor.drivers.sim import SimGel
 
-from .util import Proc, wait_until
+from .util import Collector, Proc, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
@@ -23,26 +23,6 @@ SENSORS = ("left", "right")
 H0 = Header(seq=0, stamp_ns=0, source="test")
 
 
-class Collector:
-    def __init__(self, session, key, model):
-        self.items: list = []
-        self.model = model
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample):
-        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), self.model)))
-
-    def last(self):
-        return self.items[-1][1] if self.items else None
-
-    def since(self, t):
-        return [m for (ts, m) in self.items if ts >= t]
-
-    def msgs(self):
-        return [m for _, m in self.items]
-
-    def close(self):
-        self._sub.undeclare()
 
 
 class Rig:

@@ -26,7 +26,7 @@ from services.runtime.service import open_session
 from services.sim import objects
 from services.sim.scene import make_scene
 
-from .util import Proc, free_port, wait_until
+from .util import Collector, Proc, free_port, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(280)]
 ROBOT = "panda"
@@ -56,23 +56,6 @@ def drive(op, robot, done, timeout: float, what: str, **controls) -> None:
         time.sleep(0.01)
 
 
-class Collector:
-    def __init__(self, session, key, model):
-        self.items: list = []
-        self.model = model
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample):
-        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), self.model)))
-
-    def last(self):
-        return self.items[-1][1] if self.items else None
-
-    def msgs(self):
-        return [m for _, m in self.items]
-
-    def close(self):
-        self._sub.undeclare()
 
 
 class Operator:

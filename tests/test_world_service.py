@@ -15,29 +15,12 @@ from services.sim.physics import GripModel, PhysicsParams
 from services.sim.scene import make_scene
 from services.sim.world import WorldService, WorldSettings
 
-from .util import Proc, wait_until
+from .util import Collector, Proc, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
 
 
-class Collector:
-    def __init__(self, session, key, model):
-        self.items: list = []
-        self.model = model
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample):
-        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), self.model)))
-
-    def last(self):
-        return self.items[-1][1] if self.items else None
-
-    def since(self, t):
-        return [m for (ts, m) in self.items if ts >= t]
-
-    def close(self):
-        self._sub.undeclare()
 
 
 class FakeCommander:

@@ -64,3 +64,30 @@ class Proc:
 
     def output(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path else ""
+
+
+class Collector:
+    """Decodes every sample on a key into a list (test side; the callback only decodes and appends)."""
+
+    def __init__(self, session, key, model):
+        from schemas.codec import decode
+
+        self._decode = decode
+        self.items: list = []  # (time.monotonic() at arrival, message)
+        self.model = model
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample):
+        self.items.append((time.monotonic(), self._decode(sample.payload.to_bytes(), self.model)))
+
+    def last(self):
+        return self.items[-1][1] if self.items else None
+
+    def since(self, t):
+        return [m for (ts, m) in self.items if ts >= t]
+
+    def msgs(self):
+        return [m for _, m in self.items]
+
+    def close(self):
+        self._sub.undeclare()
