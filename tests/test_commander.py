@@ -615,3 +615,13 @@ def test_old_stamped_samples_count_as_missing_when_stamp_checking_is_on(commande
     finally:
         pub.undeclare()
         watch.close()
+
+
+def test_estop_command_without_a_router_says_so_instead_of_hanging():
+    import subprocess
+    import sys
+    from .util import ROOT, free_port
+    r = subprocess.run([sys.executable, "-m", "services.cli", "commander", "estop", "--timeout-s", "1", "--set",
+                        f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]'], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 1 and "cannot reach a router" in r.stderr

@@ -196,32 +196,18 @@ class AutonomyService(Service):
 
 def control_main(action: str, argv: list[str]) -> int:
     """``t2h autonomy enable|disable|toggle|status``: ask the running autonomy service (a Zenoh query)."""
-    import argparse
     import sys
 
-    from services.runtime.config import ConfigError, ServiceSettings, load_settings
-    from services.runtime.service import open_tool_session
+    from services.runtime.cli import parse_settings, settings_parser, tool_session
 
-    p = argparse.ArgumentParser(prog=f"t2h autonomy {action}",
-                                description=f"{action} the slip-prevention autonomy of a running `t2h autonomy`")
-    p.add_argument("--config")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    prog = f"t2h autonomy {action}"
+    p = settings_parser(prog, f"{action} the slip-prevention autonomy of a running `t2h autonomy`",
+                        ServiceSettings, None)
     p.add_argument("--timeout", type=float, default=3.0, help="query timeout [s]")
-    args = p.parse_args(argv)
-    try:
-        settings = load_settings(ServiceSettings, args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"t2h autonomy {action}: {exc}", file=sys.stderr)
-        return 2
+    args, settings = parse_settings(p, ServiceSettings, argv)
     payload = b"" if action == "status" else AutonomyEnable(
         header=Header(seq=0, stamp_ns=time.time_ns(), source="t2h_autonomy_cli"), action=action).encode()
-    try:
-        session = open_tool_session(settings.zenoh, args.timeout)
-    except Exception as exc:  # zenoh's ZError when no router answers
-        print(f"t2h autonomy {action}: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}",
-              file=sys.stderr)
-        return 1
-    with session:
+    with tool_session(prog, settings, args.timeout) as session:
         replies = list(session.get(keys.autonomy_enable(settings.robot), payload=payload, timeout=args.timeout))
     for r in replies:
         if r.ok is not None:

@@ -34,10 +34,10 @@ from schemas import keys
 from schemas.codec import DecodeError, decode
 from schemas.messages import (AutonomyEnable, CalibrationRequest, ControllerState, EStop, GraspTighten, Header,
                               ObjectState, OperatorCommand, RobotState)
-from services.runtime.cli import run_service, settings_parser, setup_logging
+from services.runtime.cli import parse_settings, run_service, settings_parser, setup_logging, tool_session
 from services.runtime.clock import Ticker
-from services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
-from services.runtime.service import Service, open_session
+from services.runtime.config import Frozen, ServiceSettings
+from services.runtime.service import Service
 
 from .arbitration import Arbiter, Decision, GripperAction, GripperConfig, Measured, SafetyConfig
 from .backends import Backend, BackendError, BackendState, FrankyConfig, KinematicConfig, make_backend
@@ -391,16 +391,11 @@ def estop_main(argv: list[str]) -> int:
     parser.add_argument("--reset", action="store_true", help="release the latched E-stop instead of engaging it")
     parser.add_argument("--reason", default="t2h commander estop", help="why (shown in the commander's log)")
     parser.add_argument("--timeout-s", type=float, default=3.0, help="how long to wait for the commander's reply")
-    args = parser.parse_args(argv)
-    try:
-        settings = load_settings(CommanderSettings, args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"t2h commander estop: {exc}", file=sys.stderr)
-        return 2
+    args, settings = parse_settings(parser, CommanderSettings, argv)
     setup_logging(settings.log_level)
     msg = EStop(header=Header(seq=0, stamp_ns=time.time_ns(), source="estop_cli"), engage=not args.reset,
                 reason=args.reason[:200])
-    with open_session(settings.zenoh) as session:
+    with tool_session("t2h commander estop", settings, args.timeout_s) as session:
         replies = list(session.get(keys.estop(settings.robot), payload=msg.encode(), timeout=args.timeout_s))
     for r in replies:
         if r.ok is not None:

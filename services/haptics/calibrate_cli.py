@@ -16,18 +16,14 @@ import time
 from schemas import keys
 from schemas.codec import DecodeError, decode
 from schemas.messages import CalibrationRequest, CalibrationStatus, Header
-from services.runtime.config import ConfigError, ServiceSettings, describe, load_settings
-from services.runtime.service import open_tool_session
+from services.runtime.cli import parse_settings, settings_parser, tool_session
+from services.runtime.config import ServiceSettings
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="t2h calibrate",
-        description="Ask the haptics service to (re)take reference images and noise thresholds, and wait.",
-        epilog="Shared options (--set key=value):\n" + "\n".join(describe(ServiceSettings)),
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", help="TOML configuration file")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p = settings_parser("t2h calibrate",
+                        "Ask the haptics service to (re)take reference images and noise thresholds, and wait.",
+                        ServiceSettings, None)
     p.add_argument("--sensors", nargs="*", default=[], help="sensor ids to calibrate (default: all)")
     p.add_argument("--timeout", type=float, default=30.0, help="give up after this many seconds [s]")
     p.add_argument("--quiet", action="store_true", help="no progress line")
@@ -42,12 +38,7 @@ def render_progress(st: CalibrationStatus) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        settings = load_settings(ServiceSettings, args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"t2h calibrate: {exc}", file=sys.stderr)
-        return 2
+    args, settings = parse_settings(build_parser(), ServiceSettings, argv)
     req = CalibrationRequest(header=Header(seq=0, stamp_ns=time.time_ns(), source="t2h_calibrate"),
                              sensors=list(args.sensors), reason="t2h calibrate")
     last: list[CalibrationStatus] = []
@@ -62,12 +53,7 @@ def main(argv: list[str] | None = None) -> int:
             last[:] = [st]
 
     tty = sys.stderr.isatty()
-    try:
-        session = open_tool_session(settings.zenoh, min(args.timeout, 5.0))
-    except Exception as exc:  # zenoh's ZError when no router answers
-        print(f"t2h calibrate: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
-        return 1
-    with session:
+    with tool_session("t2h calibrate", settings, min(args.timeout, 5.0)) as session:
         sub = session.declare_subscriber(keys.calibration_status(settings.robot), on_status)
         replies = session.get(keys.calibrate(settings.robot), payload=req.encode(), timeout=args.timeout)
         result: CalibrationStatus | None = None

@@ -57,3 +57,16 @@ def run_service(prog: str, description: str, settings_cls, service_factory: Call
         logging.getLogger("t2h").error("%s: %s", prog, exc)
         return 2
     return service.run_forever()
+
+
+def tool_session(prog: str, settings, timeout_s: float):
+    """The Zenoh session of a one-shot command (``t2h calibrate``, ``t2h health``, ``t2h commander estop``,
+    ``t2h autonomy enable``...): fails after ``timeout_s`` with a plain message (exit 1) when no router
+    answers, instead of waiting for one forever like a service does."""
+    from .service import open_tool_session
+
+    try:
+        return open_tool_session(settings.zenoh, timeout_s)
+    except Exception as exc:  # zenoh raises its ZError (not a stable exported type) when no router answers
+        print(f"{prog}: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None

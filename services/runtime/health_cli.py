@@ -16,17 +16,13 @@ import time
 from schemas import keys
 from schemas.codec import DecodeError, decode
 from schemas.messages import Health
-from services.runtime.config import ConfigError, ServiceSettings, describe, load_settings
-from services.runtime.service import open_tool_session
+from services.runtime.cli import parse_settings, settings_parser, tool_session
+from services.runtime.config import ServiceSettings
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="t2h health", description=__doc__.splitlines()[0],
-                                epilog="Shared options (--set key=value):\n" + "\n".join(describe(ServiceSettings)),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = settings_parser("t2h health", __doc__.splitlines()[0], ServiceSettings, None)
     p.add_argument("services", nargs="*", help="service names to require (e.g. haptics commander)")
-    p.add_argument("--config", help="TOML configuration file")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--timeout", type=float, default=3.0, help="liveliness query timeout [s]")
     p.add_argument("--router", action="store_true", help="only check that a Zenoh router is reachable")
     p.add_argument("--watch", type=float, default=0.0, metavar="S", help="also print health messages for S seconds")
@@ -34,20 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        settings = load_settings(ServiceSettings, args.config, args.overrides)
-    except ConfigError as exc:
-        print(f"t2h health: {exc}", file=sys.stderr)
-        return 2
+    args, settings = parse_settings(build_parser(), ServiceSettings, argv)
     prefix = f"t2h/{settings.robot}/alive/"
     alive: dict[str, list[str]] = {}
-    try:
-        session = open_tool_session(settings.zenoh, args.timeout)
-    except Exception as exc:  # zenoh raises ZError (not exported as a stable type) when no router answers
-        print(f"t2h health: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
-        return 1
-    with session:
+    with tool_session("t2h health", settings, args.timeout) as session:
         if args.router:
             routers = list(session.info.routers_zid())
             print(f"routers: {', '.join(str(z) for z in routers) or 'none'}")
