@@ -1,41 +1,56 @@
 # The two entry points of a fresh machine: `make demo` and `make test`.
-# Both create the virtual environment (and install what it needs) if it is missing.
+# Each creates the virtual environment if it is missing and installs what it needs (only that):
+# the demo the core services + plotting, the tests everything they exercise.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.t2h-installed
+PIP    := $(BIN)/python -m pip --disable-pip-version-check
+DEMO_STAMP := $(VENV)/.t2h-demo
+TEST_STAMP := $(VENV)/.t2h-test
 
-.PHONY: demo test bench venv clean docs
-
-venv: $(STAMP)
+.PHONY: demo test lint bench venv clean docs
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
 # may load headless; openssl for the WAN test's certificates.
-FRANKY_SIM_DEBS := libegl1 libgl1 openssl
+TEST_DEBS := libegl1 libgl1 openssl
 
-$(STAMP): pyproject.toml
-	@missing=""; for p in $(FRANKY_SIM_DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+$(BIN)/python:
+	@echo "[setup] creating $(VENV) (Python: $$($(PYTHON) --version 2>&1))"
+	@$(PYTHON) -m venv $(VENV)
+
+$(DEMO_STAMP): pyproject.toml | $(BIN)/python
+	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib) into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[plot]'
+	@touch $@
+	@echo "[setup] done: $$(du -sh $(VENV) | cut -f1) in $(VENV)"
+
+$(TEST_STAMP): pyproject.toml | $(BIN)/python
+	@missing=""; for p in $(TEST_DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	    echo "installing$$missing (Debian packages for the tests)"; \
+	    echo "[setup] installing$$missing (Debian packages for the tests)"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,franky]'
-	@touch $(STAMP)
+	@echo "[setup] installing T2H with the test, plotting and simulated-robot extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot]'
+	@touch $@ $(DEMO_STAMP)
 
-demo: $(STAMP)
+venv: $(TEST_STAMP)
+
+demo: $(DEMO_STAMP)
 	$(BIN)/t2h demo
 
-test: $(STAMP)
+lint: $(TEST_STAMP)
+	$(BIN)/ruff check .
+
+test: lint
 	$(BIN)/python -m pytest
 
-bench: $(STAMP)
+bench: $(DEMO_STAMP)
 	$(BIN)/t2h bench
 
-docs: $(STAMP)
+docs: $(DEMO_STAMP)
 	$(BIN)/t2h keys   # the key table; docs/keys.md holds it (tests/test_schemas.py checks it is current)
 
 clean:

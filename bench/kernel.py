@@ -9,12 +9,11 @@ import json
 import time
 
 import cv2
-import numpy as np
 
-from services.haptics import reference as ref
-from services.haptics.detector import Calibration
-from services.sensor.drivers.sim import SimGel
-from schemas.messages import Header, SimContact
+from t2h.schemas.messages import Header, SimContact
+from t2h.services.tactile import reference as ref
+from t2h.services.tactile.detector import Calibration
+from t2h.services.tactile.gel import SimGel
 
 TARGET_US = 150.0
 

@@ -14,12 +14,12 @@ import time
 
 import numpy as np
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import HapticFeedback, TactileFrame
-from services.runtime.config import ZenohConfig
-from services.runtime.launcher import ProcessGroup, free_port
-from services.runtime.service import open_session
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import HapticFeedback, TactileFrame
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.launcher import ProcessGroup, free_port
+from t2h.services.runtime.service import open_session
 
 
 def _stats(a):

@@ -6,41 +6,35 @@ Subcommands are imported lazily so ``t2h --help`` stays fast and a missing optio
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import sys
 
 #: name -> (module, one-line description). Each module has ``main(argv) -> int``.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "router": ("services.runtime.router", "a Zenoh router the services connect to (clients)"),
-    "sensor": ("services.sensor.service", "tactile sensor service: DIGIT / UVC / replay / sim drivers"),
-    "haptics": ("services.haptics.service", "T2H haptics service: Algorithms 1-2, calibration"),
-    "press": ("services.sim.press", "scripted press-and-release of a simulated object on the sim gels"),
-    "calibrate": ("services.haptics.calibrate_cli", "ask the haptics service to calibrate and wait for it"),
-    "demo": ("services.demo", "run the whole simulated loop, print a summary and plot feedback"),
-    "bench": ("bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),
-    "health": ("services.runtime.health_cli", "which services are alive, and their health messages"),
-    "wan-proxy": ("services.runtime.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
-    "keys": ("schemas.keys_cli", "print the key-expression table"),
-    "record": ("services.sensor.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    # the services (each its own process)
+    "router": ("t2h.services.tools.router", "a Zenoh router the services connect to (clients)"),
+    "sensor": ("t2h.services.sensor.service", "tactile sensor service: DIGIT / UVC / replay / sim drivers"),
+    "haptics": ("t2h.services.haptics.service", "T2H haptics service: Algorithms 1-2, calibration"),
+    "autonomy": ("t2h.services.autonomy.service", "slip-prevention partial autonomy (Algorithm 3)"),
+    "quest-bridge": ("t2h.services.command.quest_bridge.service", "Quest app bridge (ROS-TCP-Endpoint v0.7.0, no ROS)"),
+    "commander": ("t2h.services.command.commander.service", "robot commander: mapping, arbitration, safety, backends"),
+    "script-operator": ("t2h.services.command.script_operator.service",
+                        "plays a script (a timeline of controller states) as the operator"),
+    "world": ("t2h.services.sim.service", "simulated object between the fingers"),
+    "press": ("t2h.services.sim.press", "scripted press-and-release of a simulated object on the sim gels"),
+    # the harness (starts and drives services)
+    "up": ("t2h.services.harness.up", "start every service as separate processes"),
+    "demo": ("t2h.services.harness.demo", "run the whole simulated loop, print a summary and plot feedback"),
+    "experiment": ("t2h.services.harness.experiment", "the paper's Section V experiment in simulation"),
+    "sim-operator": ("t2h.services.harness.sim_operator.service",
+                     "a simulated human operator that acts on the vibration it feels (experiment)"),
+    # tools
+    "calibrate": ("t2h.services.tools.calibrate", "ask the haptics service to calibrate and wait for it"),
+    "health": ("t2h.services.tools.health", "which services are alive, and their health messages"),
+    "record": ("t2h.services.tools.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
+    "keys": ("t2h.services.tools.keys", "print the key-expression table"),
+    "bench": ("t2h.bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),
 }
-
-
-def _optional(name: str, module: str, doc: str) -> None:
-    COMMANDS[name] = (module, doc)
-
-
-# Command path, autonomy and world (present once their modules exist).
-for _name, _mod, _doc in (
-    ("quest-bridge", "services.command.quest_bridge", "Quest app bridge (ROS-TCP-Endpoint v0.7.0, no ROS)"),
-    ("operator", "services.command.scripted", "scripted operator publishing controller state"),
-    ("commander", "services.command.commander", "robot commander: mapping, arbitration, safety, backends"),
-    ("autonomy", "services.autonomy.service", "slip-prevention partial autonomy (Algorithm 3)"),
-    ("world", "services.sim.world", "simulated object between the fingers"),
-    ("experiment", "services.sim.experiment", "the paper's Section V experiment in simulation"),
-    ("up", "services.up", "start every service as separate processes"),
-):
-    if importlib.util.find_spec(_mod) is not None:
-        _optional(_name, _mod, _doc)
 
 
 def usage() -> str:

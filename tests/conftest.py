@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from services.runtime.config import ZenohConfig, load_settings
-from services.runtime.service import open_session
+from t2h.services.runtime.config import ZenohConfig, load_settings
+from t2h.services.runtime.service import open_session
 
 from .util import free_port
 

@@ -363,10 +363,10 @@ class QuestClient:
                 self.send_twist(h, s.linear, s.angular)
                 self.send_inputs(h, s.lower, s.upper, s.stick, s.index, s.middle)
         else:
-            r, l = snap["right"], snap["left"]
-            self.send_buttons(rh_one_a=r.lower, rh_two_b=r.upper, rh_asx=r.stick[0], rh_asy=r.stick[1],
-                              rh_st=r.index, rh_lt=r.middle, lh_three_x=l.lower, lh_four_y=l.upper,
-                              lh_asx=l.stick[0], lh_asy=l.stick[1], lh_st=l.index, lh_lt=l.middle)
+            rh, lh = snap["right"], snap["left"]
+            self.send_buttons(rh_one_a=rh.lower, rh_two_b=rh.upper, rh_asx=rh.stick[0], rh_asy=rh.stick[1],
+                              rh_st=rh.index, rh_lt=rh.middle, lh_three_x=lh.lower, lh_four_y=lh.upper,
+                              lh_asx=lh.stick[0], lh_asy=lh.stick[1], lh_st=lh.index, lh_lt=lh.middle)
             for h in self.hands:
                 self.send_hand_vel(h, snap[h].linear, snap[h].angular)
 

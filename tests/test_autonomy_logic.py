@@ -3,10 +3,10 @@ from __future__ import annotations
 
 import pytest
 
-from schemas.messages import Header, SimContact
-from services.autonomy.logic import AutonomyParams, SlipPrevention
-from services.haptics.detector import Calibration
-from services.sensor.drivers.sim import SimGel
+from t2h.schemas.messages import Header, SimContact
+from t2h.services.autonomy.logic import AutonomyParams, SlipPrevention
+from t2h.services.tactile.detector import Calibration
+from t2h.services.tactile.gel import SimGel
 
 SENSORS = ["left", "right"]
 H0 = Header(seq=0, stamp_ns=0, source="t")

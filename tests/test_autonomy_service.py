@@ -7,13 +7,23 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import (AutonomyEnable, AutonomyState, GraspTighten, Header, Health, RobotState, SensorContact,
-                              SimContact, SlipEvent, TactileFrame)
-from services.autonomy.service import AutonomyService, AutonomySettings
-from services.haptics.detector import Calibration
-from services.sensor.drivers.sim import SimGel
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import (
+    AutonomyEnable,
+    AutonomyState,
+    GraspTighten,
+    Header,
+    Health,
+    RobotState,
+    SensorContact,
+    SimContact,
+    SlipEvent,
+    TactileFrame,
+)
+from t2h.services.autonomy.service import AutonomyService, AutonomySettings
+from t2h.services.tactile.detector import Calibration
+from t2h.services.tactile.gel import SimGel
 
 from .util import Collector, Proc, wait_until
 
@@ -229,10 +239,11 @@ def test_autonomy_process_publishes_state_and_stops_cleanly(router, zsession, tm
 def test_autonomy_control_commands(router, make_settings):
     import subprocess
     import sys
+
     from .util import ROOT
 
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "services.cli", "autonomy", *args, "--set",
+        return subprocess.run([sys.executable, "-m", "t2h", "autonomy", *args, "--set",
                                f'zenoh.connect=["{router}"]'], cwd=ROOT, capture_output=True, text=True, timeout=60)
 
     svc = AutonomyService(make_settings(AutonomySettings, "autonomy.enabled=false")).start()

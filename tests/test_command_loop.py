@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.messages import OperatorCommand
+from t2h.schemas import keys
+from t2h.schemas.messages import OperatorCommand
 
 from .quest_client import QuestClient
 from .test_commander import Watch, speed_of, states

@@ -14,11 +14,10 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import (ControllerState, EStop, GraspTighten, Header, ObjectState, OperatorCommand,
-                              RobotState)
-from services.command.commander import CommanderService, CommanderSettings
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import ControllerState, EStop, GraspTighten, Header, ObjectState, OperatorCommand, RobotState
+from t2h.services.command.commander.service import CommanderService, CommanderSettings
 
 from .util import T2H, Proc, wait_until
 
@@ -620,8 +619,9 @@ def test_old_stamped_samples_count_as_missing_when_stamp_checking_is_on(commande
 def test_estop_command_without_a_router_says_so_instead_of_hanging():
     import subprocess
     import sys
+
     from .util import ROOT, free_port
-    r = subprocess.run([sys.executable, "-m", "services.cli", "commander", "estop", "--timeout-s", "1", "--set",
+    r = subprocess.run([sys.executable, "-m", "t2h", "commander", "estop", "--timeout-s", "1", "--set",
                         f'zenoh.connect=["tcp/127.0.0.1:{free_port()}"]'], cwd=ROOT, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 1 and "cannot reach a router" in r.stderr

@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
-from services.haptics.config import HapticsSettings
-from services.runtime.config import ConfigError, load_settings, parse_value
-from services.sensor.config import SensorSettings
+from t2h.services.haptics.config import HapticsSettings
+from t2h.services.runtime.config import ConfigError, load_settings, parse_value
+from t2h.services.sensor.config import SensorSettings
 
 from .util import ROOT
 
@@ -73,7 +73,7 @@ def test_parse_value():
     ("sensor", ["sensor.fps = 60.0", "[Hz]", "sensor.driver", "sensor.crop_left_px"]),
 ])
 def test_help_documents_every_option(cmd, must):
-    out = subprocess.run([sys.executable, "-m", "services.cli", cmd, "--help"], cwd=ROOT, capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "t2h", cmd, "--help"], cwd=ROOT, capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     for text in must:
@@ -81,14 +81,14 @@ def test_help_documents_every_option(cmd, must):
 
 
 def test_bad_option_exits_2_with_a_clear_message():
-    out = subprocess.run([sys.executable, "-m", "services.cli", "haptics", "--set", "haptics.alpha=-5"], cwd=ROOT,
+    out = subprocess.run([sys.executable, "-m", "t2h", "haptics", "--set", "haptics.alpha=-5"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "haptics.alpha" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_speed_without_shared_epoch_is_refused():
-    from services.runtime.config import ClockConfig
+    from t2h.services.runtime.config import ClockConfig
     with pytest.raises(ValueError, match="epoch_ns"):
         ClockConfig(speed=4.0)
     assert ClockConfig(speed=4.0, epoch_ns=1_700_000_000_000_000_000).speed == 4.0
@@ -96,11 +96,11 @@ def test_speed_without_shared_epoch_is_refused():
 
 
 @pytest.mark.parametrize("cmd", ["router", "sensor", "haptics", "autonomy", "commander", "quest-bridge", "world",
-                                 "operator", "press"])
+                                 "script-operator", "sim-operator", "press"])
 def test_every_option_of_every_service_is_described(cmd):
-    from services.cli import COMMANDS
+    from t2h.services.cli import COMMANDS
     assert cmd in COMMANDS
-    out = subprocess.run([sys.executable, "-m", "services.cli", cmd, "--help"], cwd=ROOT, capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "t2h", cmd, "--help"], cwd=ROOT, capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     options = [line for line in out.stdout.splitlines() if line.startswith("  ") and ("  (" in line)

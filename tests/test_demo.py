@@ -14,7 +14,7 @@ from .util import ROOT
 @pytest.mark.timeout(180)
 def test_quick_tactile_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--tactile", "--quick", "--out", str(out)], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "t2h", "demo", "--tactile", "--quick", "--out", str(out)], cwd=ROOT,
                        capture_output=True, text=True, timeout=170)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "T2H demo summary" in r.stdout
@@ -33,7 +33,7 @@ def test_quick_tactile_demo_runs_end_to_end(tmp_path):
 @pytest.mark.timeout(300)
 def test_quick_loop_demo_picks_the_grape(tmp_path):
     out = tmp_path / "loop"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "demo", "--quick", "--out", str(out)], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "t2h", "demo", "--quick", "--out", str(out)], cwd=ROOT,
                        capture_output=True, text=True, timeout=290)
     assert r.returncode == 0, r.stdout + r.stderr[-3000:]
     assert "T2H demo summary: grape" in r.stdout and "SIMULATION" in r.stdout

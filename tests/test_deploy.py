@@ -12,12 +12,11 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import yaml
 
-from services.cli import COMMANDS
+from t2h.services.cli import COMMANDS
 
 from .util import ROOT
 
@@ -61,7 +60,7 @@ def print_config(command: list[str], environment: dict) -> subprocess.CompletedP
     env = {k: v for k, v in os.environ.items() if not k.startswith("T2H_")}
     env.update({k: str(v) for k, v in environment.items()})
     env["T2H_CONFIG"] = str(DEPLOY / "t2h.toml")
-    return subprocess.run([sys.executable, "-m", "services.cli", *command, "--print-config"], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "t2h", *command, "--print-config"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=60)
 
 

@@ -6,9 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from services.haptics import reference as ref
-from services.haptics.detector import (Calibration, ReferenceAccumulator, VariationDetector, authors_amplitude,
-                                       feedback_amplitude)
+from t2h.services.tactile import reference as ref
+from t2h.services.tactile.detector import (
+    Calibration,
+    ReferenceAccumulator,
+    VariationDetector,
+    authors_amplitude,
+    feedback_amplitude,
+)
 
 H, W = 60, 80
 

@@ -17,7 +17,7 @@ import sys
 
 import pytest
 
-from services.sim.experiment import PAPER_TABLE, aggregate, build_protocol, format_table, RunResult
+from t2h.services.harness.experiment import PAPER_TABLE, RunResult, aggregate, build_protocol, format_table
 
 from .util import ROOT
 
@@ -63,7 +63,7 @@ def test_aggregation_gives_mean_and_sample_std_and_the_papers_numbers():
 @pytest.mark.timeout(240)
 def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
     out = tmp_path / "exp"
-    r = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "--objects", "grape,plum", "--quick",
+    r = subprocess.run([sys.executable, "-m", "t2h", "experiment", "--objects", "grape,plum", "--quick",
                         "--speed", "4", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=230)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     assert "SIMULATION" in r.stdout and "NOT the paper's measurements" in r.stdout

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import pytest
 
-from schemas import keys
-from schemas.messages import OperatorCommand
-from services.command.backends.franky import FrankyBackend, FrankyConfig
-from services.command.commander import CommanderService, CommanderSettings
+from t2h.schemas import keys
+from t2h.schemas.messages import OperatorCommand
+from t2h.services.command.commander.backends.franky import FrankyBackend, FrankyConfig
+from t2h.services.command.commander.service import CommanderService, CommanderSettings
 
 from .test_commander import LOADED_WATCHDOG_MS, Operator, Watch, arm_deadman, settle, states
 from .util import ROOT, Proc, wait_until

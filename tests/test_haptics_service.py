@@ -8,15 +8,23 @@ import time
 import numpy as np
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import (CalibrationRequest, CalibrationStatus, HapticFeedback, Header, Health, SensorContact,
-                              SimContact, TactileFrame)
-from services.haptics.config import HapticsSettings
-from services.haptics.service import HapticsService
-from services.sensor.config import SensorSettings
-from services.sensor.service import SensorService
-from services.sensor.drivers.sim import SimGel
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import (
+    CalibrationRequest,
+    CalibrationStatus,
+    HapticFeedback,
+    Header,
+    Health,
+    SensorContact,
+    SimContact,
+    TactileFrame,
+)
+from t2h.services.haptics.config import HapticsSettings
+from t2h.services.haptics.service import HapticsService
+from t2h.services.sensor.config import SensorSettings
+from t2h.services.sensor.service import SensorService
+from t2h.services.tactile.gel import SimGel
 
 from .util import Collector, Proc, wait_until
 
@@ -263,7 +271,7 @@ def test_processes_publish_and_stop_cleanly_on_sigterm(router, zsession, tmp_pat
 
 
 def test_slip_event_plays_a_distinct_pattern_when_enabled(make_settings, sources, zsession):
-    from schemas.messages import SlipEvent
+    from t2h.schemas.messages import SlipEvent
 
     svc = HapticsService(make_settings(HapticsSettings, "haptics.slip_pattern=true", "haptics.slip_pattern_ms=300",
                                        "haptics.slip_pulse_ms=60")).start()
@@ -295,11 +303,12 @@ def test_slip_event_plays_a_distinct_pattern_when_enabled(make_settings, sources
 def test_calibrate_command_reports_progress_and_result(haptics, sources, router, zsession, tmp_path):
     import subprocess
     import sys
+
     from .util import ROOT
     fb = Collector(zsession, keys.haptic_feedback(ROBOT), HapticFeedback)
     wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors, what="fresh frames")
     fb.close()
-    out = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--set", f'zenoh.connect=["{router}"]',
+    out = subprocess.run([sys.executable, "-m", "t2h", "calibrate", "--set", f'zenoh.connect=["{router}"]',
                           "--timeout", "30"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "calibration 1: calibrated" in out.stdout and "left eta=" in out.stdout and "right eta=" in out.stdout
@@ -310,7 +319,8 @@ def test_calibrate_command_reports_progress_and_result(haptics, sources, router,
 def test_calibrate_command_without_haptics_says_so(router):
     import subprocess
     import sys
+
     from .util import ROOT
-    out = subprocess.run([sys.executable, "-m", "services.cli", "calibrate", "--set", f'zenoh.connect=["{router}"]',
+    out = subprocess.run([sys.executable, "-m", "t2h", "calibrate", "--set", f'zenoh.connect=["{router}"]',
                           "--timeout", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "no haptics service answered" in out.stderr

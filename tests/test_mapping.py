@@ -8,8 +8,8 @@ import numpy as np
 import pydantic
 import pytest
 
-from schemas.messages import ControllerState, Header
-from services.command.mapping import MappingConfig, TeleopMapping
+from t2h.schemas.messages import ControllerState, Header
+from t2h.services.command.commander.mapping import MappingConfig, TeleopMapping
 
 H = Header(seq=0, stamp_ns=0, source="test")
 

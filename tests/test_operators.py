@@ -11,9 +11,16 @@ import math
 import numpy as np
 import pytest
 
-from services.sim import objects
-from services.sim.operators import (PROFILES, Controls, Observation, OperatorBrain, TaskPlan, get_profile)
-from services.sim.scene import make_scene
+from t2h.services.harness.sim_operator.service import (
+    PROFILES,
+    Controls,
+    Observation,
+    OperatorBrain,
+    TaskPlan,
+    get_profile,
+)
+from t2h.services.sim import objects
+from t2h.services.sim.scene import make_scene
 
 DT = 1.0 / 60.0
 
@@ -258,7 +265,8 @@ def test_object_and_hand_are_compared_at_the_same_instant():
     # The object stream lags the robot stream by 0.1 s while the hand carries the plum at ~6 cm/s:
     # compared naively that is a 6 mm "slide"; compared at the object's stamp it is none.
     import collections
-    from services.sim.operators import SimOperatorService
+
+    from t2h.services.harness.sim_operator.service import SimOperatorService
 
     class Lagged(ToyWorld):
         def __init__(self, *a, **k):

@@ -13,11 +13,11 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import ControllerState, HapticFeedback, Header, Health
-from services.runtime.config import ZenohConfig
-from services.runtime.service import open_session
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import ControllerState, HapticFeedback, Header, Health
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.service import open_session
 
 from .quest_client import QuestClient
 from .util import Proc, free_port, wait_until
@@ -478,7 +478,14 @@ def test_busy_port_exits_with_a_plain_error(bridges, tmp_path):
 
 
 def test_core_axis_maps_ownership_and_haptic_targets():
-    from services.command.bridge_core import AxisMap, BridgeCore, HandUpdate, HapticSink, SampleError, parse_axes
+    from t2h.services.command.quest_bridge.logic import (
+        AxisMap,
+        BridgeCore,
+        HandUpdate,
+        HapticSink,
+        SampleError,
+        parse_axes,
+    )
 
     assert AxisMap().lin((1.0, 2.0, 3.0)) == (-1.0, -3.0, 2.0)
     assert AxisMap().ang((1.0, 2.0, 3.0)) == (2.0, -3.0, -1.0)

@@ -14,8 +14,16 @@ import time
 
 import pytest
 
-from services.command import ros1, rostcp
-from services.command.rostcp import Connected, Data, Disconnected, Registered, RosTcpServer, ServerConfig, Unregistered
+from t2h.services.command.quest_bridge import ros1, rostcp
+from t2h.services.command.quest_bridge.rostcp import (
+    Connected,
+    Data,
+    Disconnected,
+    Registered,
+    RosTcpServer,
+    ServerConfig,
+    Unregistered,
+)
 
 from .quest_client import KEEPALIVE, QuestClient, command_frame, frame, pack_ovr2ros_inputs, pack_twist
 from .util import wait_until

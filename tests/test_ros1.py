@@ -12,9 +12,19 @@ import struct
 
 import pytest
 
-from services.command import ros1
-from services.command.ros1 import (HapticFeedback, Header, OVR2ROSHapticFeedback, OVR2ROSInputs, OVRButtons,
-                                   OVRHandPosRotVel, PoseStamped, Ros1Error, Time, Twist)
+from t2h.services.command.quest_bridge import ros1
+from t2h.services.command.quest_bridge.ros1 import (
+    HapticFeedback,
+    Header,
+    OVR2ROSHapticFeedback,
+    OVR2ROSInputs,
+    OVRButtons,
+    OVRHandPosRotVel,
+    PoseStamped,
+    Ros1Error,
+    Time,
+    Twist,
+)
 
 # little-endian constants
 D0 = "0000000000000000"        # float64 0.0

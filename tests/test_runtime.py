@@ -5,11 +5,11 @@ import signal
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import Health
-from services.runtime.config import ZenohConfig
-from services.runtime.service import open_session
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import Health
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.service import open_session
 
 from .util import Proc, free_port, wait_until
 

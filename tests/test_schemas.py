@@ -4,9 +4,9 @@ from __future__ import annotations
 import msgpack
 import pytest
 
-from schemas import keys
-from schemas import messages as m
-from schemas.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, encode
+from t2h.schemas import keys
+from t2h.schemas import messages as m
+from t2h.schemas.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, encode
 
 H = m.Header(seq=3, stamp_ns=1_700_000_000_000_000_000, source="test")
 

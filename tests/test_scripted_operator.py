@@ -1,4 +1,4 @@
-"""``t2h operator``: the scripted operator, as a real process over a real Zenoh router."""
+"""``t2h script-operator``: the scripted operator, as a real process over a real Zenoh router."""
 from __future__ import annotations
 
 import json
@@ -8,13 +8,13 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import ControllerState
-from services.command import scripted
-from services.command.scripted import DEFAULT_SCRIPT, ConfigError, Segment, load_script, parse_script
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import ControllerState
+from t2h.services.command.script_operator import service as scripted
+from t2h.services.command.script_operator.service import DEFAULT_SCRIPT, ConfigError, Segment, load_script, parse_script
 
-from .util import T2H, ROOT, Proc, wait_until
+from .util import ROOT, T2H, Proc, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
@@ -65,8 +65,8 @@ def states(zsession):
         v.close()
 
 
-def operator(router, tmp_path, *sets, script=None, name="operator"):
-    args = ["operator", "--set", f'zenoh.connect=["{router}"]']
+def operator(router, tmp_path, *sets, script=None, name="script_operator"):
+    args = ["script-operator", "--set", f'zenoh.connect=["{router}"]']
     if script is not None:
         args += ["--script", str(script)]
     for s in sets:
@@ -82,7 +82,7 @@ def test_script_runs_at_the_rate_then_exits_0_with_a_neutral_state(router, zsess
     path = tmp_path / "script.json"
     path.write_text(json.dumps(SCRIPT))
     t0 = time.monotonic()
-    p = operator(router, tmp_path, "operator.rate_hz=50", script=path)
+    p = operator(router, tmp_path, "script_operator.rate_hz=50", script=path)
     try:
         rc = p.p.wait(RUN)
     finally:
@@ -95,7 +95,7 @@ def test_script_runs_at_the_rate_then_exits_0_with_a_neutral_state(router, zsess
     assert moving and all(m.linear_mps == (0.05, 0.0, -0.02) and m.angular_radps == (0.0, 0.0, 0.5) for m in moving)
     closing = by_label(right, index_trigger=1.0)
     assert closing and closing[0].header.seq > moving[-1].header.seq
-    assert all(m.app == "scripted" and m.header.source == "operator" for m in right)
+    assert all(m.app == "scripted" and m.header.source == "script_operator" for m in right)
     # the left segment: the left hand acts while the right is neutral
     acting = by_label(left, button_b=True)
     assert acting and acting[0].grip_trigger == 0.5 and acting[0].thumbstick == (0.25, -0.5)
@@ -123,7 +123,7 @@ def test_speed_factor_scales_rate_and_durations(router, zsession, states, tmp_pa
     path = tmp_path / "script.toml"
     path.write_text(TOML_SCRIPT)
     t0 = time.monotonic()
-    p = operator(router, tmp_path, "clock.speed=4", f"clock.epoch_ns={time.time_ns()}", "operator.rate_hz=20",
+    p = operator(router, tmp_path, "clock.speed=4", f"clock.epoch_ns={time.time_ns()}", "script_operator.rate_hz=20",
                  script=path)
     try:
         rc = p.p.wait(RUN)
@@ -154,7 +154,7 @@ def test_sigterm_stops_cleanly_with_everything_released(router, zsession, states
     p = operator(router, tmp_path, script=path)
     try:
         wait_until(lambda: len(states["right"].items) >= 20, RUN, what="states")
-        alive = keys.alive_service(ROBOT, "operator")
+        alive = keys.alive_service(ROBOT, "script_operator")
         assert list(zsession.liveliness().get(alive))
         assert p.stop(signal.SIGTERM, timeout=RUN) == 0
     finally:
@@ -165,12 +165,12 @@ def test_sigterm_stops_cleanly_with_everything_released(router, zsession, states
     assert all(m.button_a for m in states["right"].msgs()[:-1])
     out = p.output()
     assert "received SIGTERM" in out and "script finished" not in out and "Traceback" not in out
-    wait_until(lambda: not list(zsession.liveliness().get(keys.alive_service(ROBOT, "operator"))), WAIT,
+    wait_until(lambda: not list(zsession.liveliness().get(keys.alive_service(ROBOT, "script_operator"))), WAIT,
                what="token gone")
 
 
 def test_builtin_script_and_loop(router, zsession, states, tmp_path):
-    p = operator(router, tmp_path, "clock.speed=20", f"clock.epoch_ns={time.time_ns()}", "operator.loop=true")
+    p = operator(router, tmp_path, "clock.speed=20", f"clock.epoch_ns={time.time_ns()}", "script_operator.loop=true")
     try:
         total = DEFAULT_SCRIPT.duration_s
         # at speed 20 one pass takes total/20 s of wall time; wait for two passes worth of states
@@ -207,7 +207,7 @@ def test_bad_scripts_exit_2_with_a_plain_message(tmp_path, capsys):
         stderr = capsys.readouterr().err
         assert err in stderr and str(path) in stderr, (text, stderr)
     with pytest.raises(SystemExit) as exc:
-        scripted.main(["--set", f'operator.script="{tmp_path / "nope.toml"}"'])
+        scripted.main(["--set", f'script_operator.script="{tmp_path / "nope.toml"}"'])
     assert exc.value.code == 2 and "nope.toml" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
         scripted.main(["--set", "clock.speed=4"])
@@ -217,7 +217,7 @@ def test_bad_scripts_exit_2_with_a_plain_message(tmp_path, capsys):
 def test_bad_script_as_a_process(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text('{"segments": [{"duration_s": 1, "hnad": "left"}]}')
-    r = subprocess.run(T2H + ["operator", "--script", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(T2H + ["script-operator", "--script", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "hnad" in r.stderr and "Traceback" not in r.stderr
 

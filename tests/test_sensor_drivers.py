@@ -10,11 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from services.runtime.clock import Clock
-from services.sensor.drivers.base import DriverError
-from services.sensor.drivers.digit import DigitDriver, find_digits, list_main, list_video_nodes
-from services.sensor.drivers.replay import RecordingWriter, ReplayDriver, read_index
-from services.sensor.drivers.uvc import UvcDriver
+from t2h.services.runtime.clock import Clock
+from t2h.services.sensor.drivers.base import DriverError
+from t2h.services.sensor.drivers.digit import DigitDriver, find_digits, list_main, list_video_nodes
+from t2h.services.sensor.drivers.replay import RecordingWriter, ReplayDriver, read_index
+from t2h.services.sensor.drivers.uvc import UvcDriver
 
 # --------------------------------------------------------------------------------------------
 # A fake sysfs + udev tree, laid out like the kernel's (class links into devices/, device -> the
@@ -369,8 +369,8 @@ def test_replay_picks_its_sensor(tmp_path):
 
 def test_sim_gel_renders_an_imprint_slid_to_any_position_including_the_edges():
     """An object sliding off the gel ends as a 1-px sliver at the border: it must render, not raise."""
-    from schemas.messages import Header, SimContact
-    from services.sensor.drivers.sim import SimGel
+    from t2h.schemas.messages import Header, SimContact
+    from t2h.services.tactile.gel import SimGel
     gel = SimGel(320, 240, seed=3)
     base = gel.render(None)
     h = Header(seq=0, stamp_ns=0, source="test")

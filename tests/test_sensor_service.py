@@ -12,14 +12,14 @@ import cv2
 import numpy as np
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import Health, TactileFrame
-from services.runtime.images import frame_to_array
-from services.sensor.config import SensorSettings
-from services.sensor.drivers.base import RawFrame, TactileDriver
-from services.sensor.drivers.replay import read_index
-from services.sensor.service import SensorService
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import Health, TactileFrame
+from t2h.services.runtime.images import frame_to_array
+from t2h.services.sensor.config import SensorSettings
+from t2h.services.sensor.drivers.base import RawFrame, TactileDriver
+from t2h.services.sensor.drivers.replay import read_index
+from t2h.services.sensor.service import SensorService
 
 from .util import Proc, wait_until
 

@@ -17,14 +17,22 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import (CalibrationStatus, ControllerState, GraspTighten, HapticFeedback, Header, Health,
-                              ObjectState, RobotState, SlipEvent)
-from services.runtime.config import ZenohConfig
-from services.runtime.service import open_session
-from services.sim import objects
-from services.sim.scene import make_scene
+from t2h.schemas import keys
+from t2h.schemas.messages import (
+    CalibrationStatus,
+    ControllerState,
+    GraspTighten,
+    HapticFeedback,
+    Header,
+    Health,
+    ObjectState,
+    RobotState,
+    SlipEvent,
+)
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.service import open_session
+from t2h.services.sim import objects
+from t2h.services.sim.scene import make_scene
 
 from .util import Collector, Proc, free_port, wait_until
 

@@ -9,11 +9,11 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import HapticFeedback, Health, RobotState
-from services.runtime.config import ZenohConfig
-from services.runtime.service import open_session
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import HapticFeedback, Health, RobotState
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.service import open_session
 
 from .util import ROOT, free_port, wait_until
 
@@ -34,7 +34,7 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
     zport, qport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     log = open(tmp_path / "up.out", "w+")
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--sim", "--router", endpoint,
+    p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--router", endpoint,
                           "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--logs", str(tmp_path / "logs")],
                          cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
     session = None
@@ -62,8 +62,8 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
         assert feedback[-1].amplitude == 0.0
         wait_until(lambda: robot and robot[-1].backend == "kinematic", what="kinematic robot state")
         # the grasp scene: the gripper starts open around the plum, a few mm wider than it
-        from services.sim import objects
-        from services.sim.scene import make_scene
+        from t2h.services.sim import objects
+        from t2h.services.sim.scene import make_scene
         start = make_scene("grasp").gripper_start(objects.get("plum"))
         assert robot[-1].gripper_width_m == pytest.approx(start.width_m, abs=1e-4)
         assert robot[-1].position_m == pytest.approx(start.position_m, abs=1e-4)
@@ -103,11 +103,11 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
 
 
 def test_health_command_sees_live_services(router, make_settings):
-    from services.haptics.config import HapticsSettings
-    from services.haptics.service import HapticsService
+    from t2h.services.haptics.config import HapticsSettings
+    from t2h.services.haptics.service import HapticsService
     svc = HapticsService(make_settings(HapticsSettings)).start()
     try:
-        base = [sys.executable, "-m", "services.cli", "health", "--set", f'zenoh.connect=["{router}"]']
+        base = [sys.executable, "-m", "t2h", "health", "--set", f'zenoh.connect=["{router}"]']
         ok = subprocess.run(base + ["haptics", "--watch", "1.5"], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert ok.returncode == 0, ok.stderr
         assert "alive: haptics (haptics)" in ok.stdout and "haptics/haptics degraded" in ok.stdout and "left:no_frames" in ok.stdout
@@ -120,7 +120,7 @@ def test_health_command_sees_live_services(router, make_settings):
 
 
 def test_health_router_check(router):
-    base = [sys.executable, "-m", "services.cli", "health", "--router", "--timeout", "1"]
+    base = [sys.executable, "-m", "t2h", "health", "--router", "--timeout", "1"]
     up = subprocess.run(base + ["--set", f'zenoh.connect=["{router}"]'], cwd=ROOT, capture_output=True, text=True,
                         timeout=60)
     assert up.returncode == 0 and up.stdout.startswith("routers: ") and "none" not in up.stdout

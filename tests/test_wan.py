@@ -9,7 +9,6 @@ the commander's watchdog; the routers reconnect when the link is restored.
 """
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
@@ -19,12 +18,12 @@ from pathlib import Path
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import ControllerState, Header, RobotState
-from services.runtime.config import ZenohConfig
-from services.runtime.service import open_session
-from services.runtime.wanproxy import WanProxy
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import ControllerState, Header, RobotState
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.service import open_session
+from t2h.services.tools.wanproxy import WanProxy
 
 from .util import ROOT, Proc, free_port, wait_until
 
@@ -169,7 +168,7 @@ def test_wan_proxy_cli_delays_and_stops_on_sigterm(tmp_path):
 
     threading.Thread(target=serve, daemon=True).start()
     listen = free_port()
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "wan-proxy", "--listen", f"127.0.0.1:{listen}",
+    p = subprocess.Popen([sys.executable, "-m", "t2h", "wan-proxy", "--listen", f"127.0.0.1:{listen}",
                           "--target", f"127.0.0.1:{port}", "--delay-ms", "50"], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)
     try:

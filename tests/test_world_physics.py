@@ -5,9 +5,9 @@ import math
 
 import pytest
 
-from services.sim import objects
-from services.sim.physics import Fingers, GripModel, PhysicsParams, World, vary
-from services.sim.scene import make_scene
+from t2h.services.sim import objects
+from t2h.services.sim.physics import Fingers, GripModel, PhysicsParams, World, vary
+from t2h.services.sim.scene import make_scene
 
 DT = 0.01
 

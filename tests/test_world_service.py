@@ -7,13 +7,12 @@ import time
 
 import pytest
 
-from schemas import keys
-from schemas.codec import decode
-from schemas.messages import Header, Health, ObjectState, RobotState, SimContact
-from services.sim import objects
-from services.sim.physics import GripModel, PhysicsParams
-from services.sim.scene import make_scene
-from services.sim.world import WorldService, WorldSettings
+from t2h.schemas import keys
+from t2h.schemas.messages import Header, Health, ObjectState, RobotState, SimContact
+from t2h.services.sim import objects
+from t2h.services.sim.physics import GripModel, PhysicsParams
+from t2h.services.sim.scene import make_scene
+from t2h.services.sim.service import WorldService, WorldSettings
 
 from .util import Collector, Proc, wait_until
 

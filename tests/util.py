@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Callable
 
 ROOT = Path(__file__).resolve().parent.parent
-T2H = [sys.executable, "-m", "services.cli"]
+T2H = [sys.executable, "-m", "t2h"]
 
 
 def free_port() -> int:
@@ -70,7 +70,7 @@ class Collector:
     """Decodes every sample on a key into a list (test side; the callback only decodes and appends)."""
 
     def __init__(self, session, key, model):
-        from schemas.codec import decode
+        from t2h.schemas.codec import decode
 
         self._decode = decode
         self.items: list = []  # (time.monotonic() at arrival, message)

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.haptics.detector import ReferenceAccumulator, VariationDetector
+from t2h.services.tactile.detector import ReferenceAccumulator, VariationDetector
 
 
 @dataclass(frozen=True)

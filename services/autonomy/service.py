@@ -15,14 +15,22 @@ import time
 
 from pydantic import Field
 
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import (AutonomyEnable, AutonomyState, GraspTighten, Header, RobotState, SensorContact, SlipEvent,
-                              TactileFrame)
-from services.runtime.cli import run_service
-from services.runtime.config import Frozen, ServiceSettings
-from services.runtime.images import frame_to_array
-from services.runtime.service import Service
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import (
+    AutonomyEnable,
+    AutonomyState,
+    GraspTighten,
+    Header,
+    RobotState,
+    SensorContact,
+    SlipEvent,
+    TactileFrame,
+)
+from t2h.services.runtime.cli import run_service
+from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.images import frame_to_array
+from t2h.services.runtime.service import Service
 
 from .logic import AutonomyParams, SlipPrevention
 
@@ -198,7 +206,7 @@ def control_main(action: str, argv: list[str]) -> int:
     """``t2h autonomy enable|disable|toggle|status``: ask the running autonomy service (a Zenoh query)."""
     import sys
 
-    from services.runtime.cli import parse_settings, settings_parser, tool_session
+    from t2h.services.runtime.cli import parse_settings, settings_parser, tool_session
 
     prog = f"t2h autonomy {action}"
     p = settings_parser(prog, f"{action} the slip-prevention autonomy of a running `t2h autonomy`",

@@ -5,7 +5,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import Frozen, ServiceSettings
 
 
 class HapticsConfig(Frozen):
@@ -35,7 +35,7 @@ class HapticsConfig(Frozen):
     @field_validator("sensors")
     @classmethod
     def _ids(cls, v: list[str]) -> list[str]:
-        from schemas.keys import check_id
+        from t2h.schemas.keys import check_id
 
         if not v or len(set(v)) != len(v):
             raise ValueError("sensors must be a non-empty list of unique ids")

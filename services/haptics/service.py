@@ -14,18 +14,23 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import (CalibrationRequest, CalibrationStatus, HapticFeedback, SensorCalibration,
-                              SensorContact, SlipEvent, TactileFrame)
-from services.runtime.cli import run_service
-from services.runtime.images import frame_to_array
-from services.runtime.service import Input, Service
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import (
+    CalibrationRequest,
+    CalibrationStatus,
+    HapticFeedback,
+    SensorCalibration,
+    SensorContact,
+    SlipEvent,
+    TactileFrame,
+)
+from t2h.services.runtime.cli import run_service
+from t2h.services.runtime.images import frame_to_array
+from t2h.services.runtime.service import Input, Service
+from t2h.services.tactile.detector import Calibration, VariationDetector, authors_amplitude, feedback_amplitude
 
 from .config import HapticsSettings
-from .detector import Calibration, VariationDetector, authors_amplitude, feedback_amplitude
 
 
 @dataclass

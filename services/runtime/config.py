@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 #: Tables a service ignores in a shared deployment file because they belong to other services.
 SERVICE_SECTIONS = {
-    "sensor", "haptics", "quest_bridge", "commander", "autonomy", "world", "operator", "press", "experiment",
+    "sensor", "haptics", "quest_bridge", "commander", "autonomy", "world", "script_operator", "sim_operator", "press",
+    "experiment",
     "demo", "router", "up",
 }
 

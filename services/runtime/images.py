@@ -4,8 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from schemas.codec import DecodeError
-from schemas.messages import PIXEL_FORMATS, TactileFrame
+from t2h.schemas.codec import DecodeError
+from t2h.schemas.messages import PIXEL_FORMATS, TactileFrame
 
 
 def frame_to_array(msg: TactileFrame) -> np.ndarray:

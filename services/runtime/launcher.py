@@ -53,7 +53,7 @@ class ProcessGroup:
         log_file = open(log_path, "wb")
         full_env = dict(self.env)
         full_env.update(env or {})
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", *args], env=full_env, stdout=log_file,
+        proc = subprocess.Popen([sys.executable, "-m", "t2h", *args], env=full_env, stdout=log_file,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         child = Child(name, args, proc, log_path, log_file)
         self.children.append(child)

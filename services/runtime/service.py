@@ -19,13 +19,13 @@ import logging
 import signal
 import threading
 import time
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from schemas import keys
-from schemas.codec import DecodeError, Message, decode
-from schemas.messages import Header, Health
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, Message, decode
+from t2h.schemas.messages import Header, Health
 
 from .clock import Clock
 from .config import ServiceSettings, ZenohConfig, dump
@@ -396,8 +396,3 @@ class Service:
 class StartAborted(RuntimeError):
     """SIGINT/SIGTERM arrived before the service had started (e.g. while waiting for its router)."""
 
-
-def run_in_thread(fn: Callable[[], Any], name: str) -> threading.Thread:
-    t = threading.Thread(target=fn, name=name, daemon=True)
-    t.start()
-    return t

@@ -5,7 +5,7 @@ from typing import Literal
 
 from pydantic import Field, field_validator
 
-from services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import Frozen, ServiceSettings
 
 Driver = Literal["digit", "uvc", "replay", "sim"]
 RESOLUTIONS = {"QVGA": (320, 240), "VGA": (640, 480)}
@@ -50,7 +50,7 @@ class SensorConfig(Frozen):
     @field_validator("ids")
     @classmethod
     def _ids(cls, v: list[str]) -> list[str]:
-        from schemas.keys import check_id
+        from t2h.schemas.keys import check_id
 
         if not v:
             raise ValueError("at least one sensor id")

@@ -8,15 +8,14 @@ errors are counted and shown as health flags (``left:timeout``, ``right:frozen``
 from __future__ import annotations
 
 import threading
-import time
 
 import cv2
 import numpy as np
 
-from schemas import keys
-from schemas.messages import SimContact, TactileFrame
-from services.runtime.cli import run_service
-from services.runtime.service import Service
+from t2h.schemas import keys
+from t2h.schemas.messages import SimContact, TactileFrame
+from t2h.services.runtime.cli import run_service
+from t2h.services.runtime.service import Service
 
 from .config import RESOLUTIONS, SensorSettings
 from .drivers.base import DriverError, RawFrame, TactileDriver

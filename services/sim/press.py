@@ -11,12 +11,12 @@ from typing import Literal
 
 from pydantic import Field
 
-from schemas import keys
-from schemas.messages import SimContact
-from services.runtime.cli import run_service
-from services.runtime.clock import Ticker
-from services.runtime.config import Frozen, ServiceSettings
-from services.runtime.service import Service
+from t2h.schemas import keys
+from t2h.schemas.messages import SimContact
+from t2h.services.runtime.cli import run_service
+from t2h.services.runtime.clock import Ticker
+from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.service import Service
 
 
 class PressConfig(Frozen):

@@ -35,7 +35,7 @@ os.environ.setdefault("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")
 import cv2  # noqa: E402  (after the environment tweak above)
 import numpy as np  # noqa: E402
 
-from .base import DriverError, RawFrame, TactileDriver  # noqa: E402
+from .base import DriverError, RawFrame, TactileDriver
 
 log = logging.getLogger("t2h.sensor.capture")
 

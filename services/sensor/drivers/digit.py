@@ -11,7 +11,7 @@ names the sensor. The driver finds its ``/dev/videoN`` from that serial, the way
   ``S:`` symlinks (``v4l/by-id/...``).
 
 Either source is enough (udev first); both roots are constructor arguments so tests run on a
-fake tree. ``python -m services.sensor.drivers.digit`` lists what is found.
+fake tree. ``python -m t2h.services.sensor.drivers.digit`` lists what is found.
 
 Modes (the DIGIT's firmware): QVGA 320x240 at 60 or 30 fps (default 60, as digit-interface),
 VGA 640x480 at 30 or 15 fps (VGA glitches on some hosts). Another rate is refused up front, and
@@ -233,7 +233,7 @@ class DigitDriver(CaptureDriver):
 
 def list_main(argv: list[str] | None = None) -> int:
     """Print the DIGITs (and, with ``--all``, every video node) found on this machine."""
-    p = argparse.ArgumentParser(prog="python -m services.sensor.drivers.digit",
+    p = argparse.ArgumentParser(prog="python -m t2h.services.sensor.drivers.digit",
                                 description="List connected DIGIT tactile sensors (serial, device).")
     p.add_argument("--all", action="store_true", help="list every video node, not only DIGIT capture nodes")
     p.add_argument("--sysfs", default="/sys", help=argparse.SUPPRESS)

@@ -49,7 +49,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Union
 
-from services.runtime.stats import Counters
+from t2h.services.runtime.stats import Counters
 
 from . import ros1
 

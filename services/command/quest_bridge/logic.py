@@ -18,10 +18,9 @@ Two jobs, with no sockets, no Zenoh and no clock of its own (callers pass ``now_
 """
 from __future__ import annotations
 
-import zlib
-
 import math
 import re
+import zlib
 from dataclasses import dataclass, field
 from typing import Hashable, Iterable, Literal, Sequence
 

@@ -1,7 +1,7 @@
 """``t2h keys``: print the key-expression table (the one in docs/keys.md)."""
 from __future__ import annotations
 
-from . import keys
+from t2h.schemas import keys
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,8 +28,8 @@ from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from schemas.messages import ControllerState
-from services.runtime.config import Frozen
+from t2h.schemas.messages import ControllerState
+from t2h.services.runtime.config import Frozen
 
 Vec3 = tuple[float, float, float]
 ZERO: Vec3 = (0.0, 0.0, 0.0)

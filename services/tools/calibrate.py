@@ -13,11 +13,11 @@ import sys
 import threading
 import time
 
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import CalibrationRequest, CalibrationStatus, Header
-from services.runtime.cli import parse_settings, settings_parser, tool_session
-from services.runtime.config import ServiceSettings
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import CalibrationRequest, CalibrationStatus, Header
+from t2h.services.runtime.cli import parse_settings, settings_parser, tool_session
+from t2h.services.runtime.config import ServiceSettings
 
 
 def build_parser() -> argparse.ArgumentParser:

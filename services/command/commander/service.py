@@ -30,17 +30,26 @@ from typing import Literal
 import zenoh
 from pydantic import Field, model_validator
 
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import (AutonomyEnable, CalibrationRequest, ControllerState, EStop, GraspTighten, Header,
-                              ObjectState, OperatorCommand, RobotState)
-from services.runtime.cli import parse_settings, run_service, settings_parser, setup_logging, tool_session
-from services.runtime.clock import Ticker
-from services.runtime.config import Frozen, ServiceSettings
-from services.runtime.service import Service
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import (
+    AutonomyEnable,
+    CalibrationRequest,
+    ControllerState,
+    EStop,
+    GraspTighten,
+    Header,
+    ObjectState,
+    OperatorCommand,
+    RobotState,
+)
+from t2h.services.runtime.cli import parse_settings, run_service, settings_parser, setup_logging, tool_session
+from t2h.services.runtime.clock import Ticker
+from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.service import Service
 
 from .arbitration import Arbiter, Decision, GripperAction, GripperConfig, Measured, SafetyConfig
-from .backends import Backend, BackendError, BackendState, FrankyConfig, KinematicConfig, make_backend
+from .backends import Backend, BackendState, FrankyConfig, KinematicConfig, make_backend
 from .mapping import MappingConfig, TeleopCommand, TeleopMapping
 
 

@@ -14,7 +14,7 @@ mode); this service *is* that endpoint (:mod:`.rostcp`), so both connect to it u
 
 The app-specific part (which topic means what, which ROS message carries it) is the small
 adapter below; ownership, merging, the axis map and the haptic schedule are in
-:mod:`.bridge_core`, which a WebXR transport can reuse. Socket threads only hand data over: the
+:mod:`.logic`, which a WebXR transport can reuse. Socket threads only hand data over: the
 service loop drains the server's events, publishes on Zenoh and queues the haptic frames.
 """
 from __future__ import annotations
@@ -29,15 +29,25 @@ import pydantic
 import zenoh
 from pydantic import Field, field_validator
 
-from schemas import keys
-from schemas.messages import ControllerState, HapticFeedback
-from services.runtime.cli import run_service
-from services.runtime.config import Frozen, ServiceSettings
-from services.runtime.service import Service
+from t2h.schemas import keys
+from t2h.schemas.messages import ControllerState, HapticFeedback
+from t2h.services.runtime.cli import run_service
+from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.service import Service
 
 from . import ros1, rostcp
-from .bridge_core import (AUTHORS_ANGULAR, AUTHORS_LINEAR, HANDS, AxisMap, BridgeCore, HandUpdate, HapticSend,
-                          HapticSink, SampleError, parse_axes)
+from .logic import (
+    AUTHORS_ANGULAR,
+    AUTHORS_LINEAR,
+    HANDS,
+    AxisMap,
+    BridgeCore,
+    HandUpdate,
+    HapticSend,
+    HapticSink,
+    SampleError,
+    parse_axes,
+)
 
 QUEST2ROS = "quest2ros"
 #: The refresh is scheduled this fraction of ``haptic_refresh_ms`` after the last send, so that

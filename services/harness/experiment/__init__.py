@@ -43,16 +43,15 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import ControllerState, HapticFeedback, ObjectState, RobotState, SlipEvent
-from services.runtime.clock import Clock
-from services.runtime.config import ZenohConfig
-from services.runtime.launcher import ProcessGroup, free_port
-from services.runtime.service import open_session
-
-from . import objects
-from .operators import PROFILES
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import ControllerState, HapticFeedback, ObjectState, RobotState, SlipEvent
+from t2h.services.harness.sim_operator.service import PROFILES
+from t2h.services.runtime.clock import Clock
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.launcher import ProcessGroup, free_port
+from t2h.services.runtime.service import open_session
+from t2h.services.sim import objects
 
 ROBOT = "panda"
 SIM_NOTE = ("These numbers come from a SIMULATION (simulated operators, sensors, robot and objects); they are "
@@ -305,7 +304,7 @@ COMMON_SETS = {
     "commander": ["commander.backend=kinematic", "commander.safety.watchdog_timeout_ms=400",
                   "commander.safety.workspace_min_m=[0.2, -0.5, 0.0]", "commander.object_max_age_ms=400"],
     "world": ["world.robot_max_age_ms=300", 'world.scene="paper"'],
-    "operator": ["experiment.input_max_age_ms=600"],
+    "sim_operator": ["sim_operator.input_max_age_ms=600"],
 }
 
 
@@ -467,10 +466,10 @@ class Experiment:
             names.append(self.group.start(f"{tag}_commander", ["commander", *_sets(COMMON_SETS["commander"])]).name)
             names.append(self.group.start(f"{tag}_world", ["world", *_sets(COMMON_SETS["world"] + [
                 f'world.object="{spec.object}"', f"world.seed={spec.seed}", f"world.variation={cfg.variation}"])]).name)
-            op = self.group.start(f"{tag}_operator", ["experiment", "operator", *_sets(COMMON_SETS["operator"] + [
-                f'experiment.profile="{spec.profile}"', f'experiment.object="{spec.object}"',
-                f"experiment.seed={spec.seed}", f"experiment.max_duration_s={cfg.max_run_s}",
-                f'experiment.result_path="{result_path.as_posix()}"'])])
+            op = self.group.start(f"{tag}_operator", ["sim-operator", *_sets(COMMON_SETS["sim_operator"] + [
+                f'sim_operator.profile="{spec.profile}"', f'sim_operator.object="{spec.object}"',
+                f"sim_operator.seed={spec.seed}", f"sim_operator.max_duration_s={cfg.max_run_s}",
+                f'sim_operator.result_path="{result_path.as_posix()}"'])])
             names.append(op.name)
             wall_limit = 40.0 + (cfg.max_run_s + 30.0) / cfg.speed * 1.5
             while op.alive():
@@ -778,11 +777,8 @@ def check_speed(specs: list[RunSpec], cfg: RunnerConfig, fast: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "operator":
-        from .operators import main as operator_main
-        return operator_main(argv[1:])
     p = argparse.ArgumentParser(prog="t2h experiment", description=__doc__.split("\n\n")[0],
-                                epilog="`t2h experiment operator --help`: the simulated operator process on its own.\n\n"
+                                epilog="`t2h sim-operator --help`: the simulated operator process on its own.\n\n"
                                 + SIM_NOTE, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", default=",".join(objects.NAMES), help="comma-separated objects (default: all nine)")
     p.add_argument("--runs", type=int, default=None, help="runs per (operator, PA) cell instead of the paper's 3/2")

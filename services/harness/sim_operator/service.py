@@ -43,15 +43,14 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from schemas import keys
-from schemas.messages import ControllerState, HapticFeedback, ObjectState, RobotState
-from services.runtime.cli import run_service
-from services.runtime.clock import Ticker
-from services.runtime.config import Frozen, ServiceSettings
-from services.runtime.service import Service
-
-from . import objects
-from .scene import Scene, make_scene
+from t2h.schemas import keys
+from t2h.schemas.messages import ControllerState, HapticFeedback, ObjectState, RobotState
+from t2h.services.runtime.cli import run_service
+from t2h.services.runtime.clock import Ticker
+from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.service import Service
+from t2h.services.sim import objects
+from t2h.services.sim.scene import Scene, make_scene
 
 Vec3 = tuple[float, float, float]
 
@@ -609,7 +608,7 @@ class OperatorBrain:
 # The process
 # ----------------------------------------------------------------------------------------------
 class SimOperatorConfig(Frozen):
-    """Table ``[experiment]`` of the simulated operator process."""
+    """Table ``[sim_operator]`` of ``t2h sim-operator``."""
 
     profile: str = Field("experienced", description=f"operator profile: {', '.join(PROFILES)}")
     object: str = Field("grape", description=f"the object to move: {', '.join(objects.NAMES)}")
@@ -625,14 +624,14 @@ class SimOperatorConfig(Frozen):
 
 
 class SimOperatorSettings(ServiceSettings):
-    experiment: SimOperatorConfig = Field(default_factory=SimOperatorConfig)
+    sim_operator: SimOperatorConfig = Field(default_factory=SimOperatorConfig)
 
 
 class SimOperatorService(Service):
     name = "sim-operator"
 
     def setup(self) -> None:
-        cfg = self.cfg = self.settings.experiment
+        cfg = self.cfg = self.settings.sim_operator
         self.brain = OperatorBrain(get_profile(cfg.profile), cfg.object, seed=cfg.seed, calibrate=cfg.calibrate,
                                    calibration_wait_s=cfg.calibration_wait_s, max_duration_s=cfg.max_duration_s)
         age = cfg.input_max_age_ms / 1000.0
@@ -730,9 +729,9 @@ class SimOperatorService(Service):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("t2h experiment operator", "A simulated operator (Section V experiment) publishing "
+    return run_service("t2h sim-operator", "A simulated operator (Section V experiment) publishing "
                        "controller state from the haptic feedback and the visible robot/object motion.",
-                       SimOperatorSettings, SimOperatorService, "experiment", argv)
+                       SimOperatorSettings, SimOperatorService, "sim_operator", argv)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from schemas.messages import GraspTighten
-from services.runtime.config import Frozen
+from t2h.schemas.messages import GraspTighten
+from t2h.services.runtime.config import Frozen
 
 from .mapping import ZERO, GripperIntent, TeleopCommand, Vec3
 

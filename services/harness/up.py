@@ -14,7 +14,6 @@ the same processes, your hardware.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import signal
 import socket
@@ -23,12 +22,12 @@ import threading
 import time
 from pathlib import Path
 
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import AutonomyState, HapticFeedback, RobotState
-from services.runtime.config import ZenohConfig
-from services.runtime.launcher import ProcessGroup
-from services.runtime.service import open_session
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import AutonomyState, HapticFeedback, RobotState
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.launcher import ProcessGroup
+from t2h.services.runtime.service import open_session
 
 
 def local_addresses() -> list[str]:
@@ -64,10 +63,10 @@ def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]
     extra["haptics"] += ["--set", "haptics.calibrate_on_start=true"]
     extra["quest_bridge"] += ["--set", f"quest_bridge.port={args.quest_port}",
                               "--set", f'quest_bridge.host="{args.quest_host}"']
-    world = args.sim and importlib.util.find_spec("services.sim.world") is not None
+    world = args.sim
     if world:
-        from services.sim import objects
-        from services.sim.scene import make_scene
+        from t2h.services.sim import objects
+        from t2h.services.sim.scene import make_scene
 
         spec = objects.get(args.object)
         start = make_scene("grasp").gripper_start(spec)
@@ -136,7 +135,7 @@ class Status:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.object and args.sim:
-        from services.sim import objects
+        from t2h.services.sim import objects
         if args.object not in objects.NAMES:
             print(f"t2h up: unknown object {args.object!r}; one of {', '.join(objects.NAMES)}", file=sys.stderr)
             return 2

@@ -26,15 +26,14 @@ from typing import Literal
 import cv2
 from pydantic import Field, field_validator
 
-from schemas import keys
-from schemas.codec import DecodeError
-from schemas.messages import TactileFrame
-from services.runtime.cli import settings_parser, setup_logging
-from services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
-from services.runtime.images import frame_to_array
-from services.runtime.service import Service
-
-from .drivers.replay import RecordingWriter
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError
+from t2h.schemas.messages import TactileFrame
+from t2h.services.runtime.cli import settings_parser, setup_logging
+from t2h.services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
+from t2h.services.runtime.images import frame_to_array
+from t2h.services.runtime.service import Service
+from t2h.services.sensor.drivers.replay import RecordingWriter
 
 
 class RecordConfig(Frozen):

@@ -12,9 +12,9 @@ import threading
 
 from pydantic import Field
 
-from .cli import parse_settings, settings_parser, setup_logging
-from .config import Frozen, ServiceSettings, ZenohConfig
-from .service import open_session
+from t2h.services.runtime.cli import parse_settings, settings_parser, setup_logging
+from t2h.services.runtime.config import Frozen, ServiceSettings, ZenohConfig
+from t2h.services.runtime.service import open_session
 
 log = logging.getLogger("t2h.router")
 

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import keys
-from schemas.codec import DecodeError, decode
-from schemas.messages import CalibrationStatus, HapticFeedback, Health, SimContact
-from services.runtime.config import ZenohConfig
-from services.runtime.launcher import ProcessGroup, free_port
-from services.runtime.service import open_session
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.messages import CalibrationStatus, HapticFeedback, Health, SimContact
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.launcher import ProcessGroup, free_port
+from t2h.services.runtime.service import open_session
 
 ROBOT = "panda"
 
@@ -237,7 +237,7 @@ def run_tactile_demo(out: Path, seed: int = 0, quick: bool = False) -> dict:
 def print_summary(s: dict) -> None:
     print("\nT2H demo summary (simulated sensors and object)")
     print(f"  duration            {s['duration_s']} s")
-    print(f"  frames published    " + ", ".join(f"{k}: {v}" for k, v in s["frames"].items()))
+    print("  frames published    " + ", ".join(f"{k}: {v}" for k, v in s["frames"].items()))
     c = s["calibration"]
     print(f"  calibration         {c['state']} in {c['duration_s']} s, eta " +
           ", ".join(f"{k}={v}" for k, v in c["eta"].items()))
@@ -257,8 +257,9 @@ def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grap
     haptics, autonomy, commander(kinematic), world, operator); the demo adds a listener for the
     latency figures and the services' health.
     """
-    from services.runtime.clock import Clock
-    from services.sim.experiment import Experiment, Progress, RunnerConfig, RunSpec, plot_feedback, run_seed
+    from t2h.services.runtime.clock import Clock
+
+    from .experiment import Experiment, Progress, RunnerConfig, RunSpec, plot_feedback, run_seed
 
     cfg = RunnerConfig(speed=speed, out=out, seed=seed, variation=0.0)
     spec = RunSpec(0, obj, "experienced", "experienced", pa, 0, run_seed(seed, obj, "experienced", pa, 0))
@@ -359,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.tactile:
             summary = run_tactile_demo(out, seed=args.seed, quick=args.quick)
         else:
-            from services.sim import objects
+            from t2h.services.sim import objects
             try:
                 objects.get(args.object)
             except ValueError as exc:

@@ -17,9 +17,10 @@ import math
 
 from pydantic import Field, field_validator
 
-from services.runtime.config import Frozen
+from t2h.services.runtime.config import Frozen
 
 from .base import Backend, BackendState, Quat, Vec3
+
 
 class KinematicConfig(Frozen):
     """Table ``[commander.kinematic]``."""

@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 from pydantic import Field
 
-from services.runtime.config import Frozen
+from t2h.services.runtime.config import Frozen
 
 from .base import Backend, BackendError, BackendState, Vec3
 

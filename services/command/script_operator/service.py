@@ -1,8 +1,8 @@
-"""``t2h operator``: a scripted operator that publishes the same controller state as the Quest bridge.
+"""``t2h script-operator``: a scripted operator that publishes the same controller state as the Quest bridge.
 
 For the demo, the autonomy experiment and tests: instead of a person with a headset, a timeline of
 segments drives ``t2h/<robot>/operator/<hand>/controller`` (:class:`~schemas.messages.ControllerState`,
-robot frame, i.e. what the bridge publishes *after* its axis map) at ``operator.rate_hz`` on the
+robot frame, i.e. what the bridge publishes *after* its axis map) at ``script_operator.rate_hz`` on the
 shared clock (``clock.speed`` scales the rate and every duration). The process exits 0 when the
 script ends (after one neutral state per hand: buttons released, triggers at 0, zero twist), and
 publishes that same neutral state when stopped by SIGINT/SIGTERM.
@@ -38,12 +38,12 @@ from typing import Annotated, Literal
 import pydantic
 from pydantic import Field
 
-from schemas import keys
-from schemas.messages import ControllerState
-from services.runtime.cli import settings_parser, setup_logging
-from services.runtime.clock import Ticker
-from services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
-from services.runtime.service import Service
+from t2h.schemas import keys
+from t2h.schemas.messages import ControllerState
+from t2h.services.runtime.cli import settings_parser, setup_logging
+from t2h.services.runtime.clock import Ticker
+from t2h.services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
+from t2h.services.runtime.service import Service
 
 Unit = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -159,15 +159,15 @@ class OperatorConfig(Frozen):
 
 
 class OperatorSettings(ServiceSettings):
-    operator: OperatorConfig = Field(default_factory=OperatorConfig)
+    script_operator: OperatorConfig = Field(default_factory=OperatorConfig)
 
 
 class ScriptedOperator(Service):
-    name = "operator"
+    name = "script-operator"
 
     def __init__(self, settings: OperatorSettings, session=None, script: Script | None = None):
         super().__init__(settings, session)
-        self.cfg: OperatorConfig = settings.operator
+        self.cfg: OperatorConfig = settings.script_operator
         self.script = script if script is not None else load_script(self.cfg.script)
         self.ticks = 0
         self.segment_index: int | None = None
@@ -224,17 +224,17 @@ class ScriptedOperator(Service):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = settings_parser("t2h operator", "Scripted operator: publishes controller state from a timeline of "
-                             "segments (TOML or JSON), then exits 0.", OperatorSettings, "operator")
-    parser.add_argument("--script", help="script file (.toml or .json); same as --set operator.script=PATH")
+    parser = settings_parser("t2h script-operator", "Scripted operator: publishes controller state from a timeline of "
+                             "segments (TOML or JSON), then exits 0.", OperatorSettings, "script_operator")
+    parser.add_argument("--script", help="script file (.toml or .json); same as --set script_operator.script=PATH")
     parser.add_argument("--print-script", action="store_true", help="print the script that would run (JSON) and exit")
     args = parser.parse_args(argv)
     overrides = list(args.overrides)
     if args.script:
-        overrides.append(f"operator.script={json.dumps(args.script)}")
+        overrides.append(f"script_operator.script={json.dumps(args.script)}")
     try:
         settings = load_settings(OperatorSettings, args.config, overrides)
-        script = load_script(settings.operator.script)
+        script = load_script(settings.script_operator.script)
     except ConfigError as exc:
         parser.exit(2, f"{parser.prog}: {exc}\n")
     if settings.clock.speed != 1.0 and settings.clock.epoch_ns == 0:
@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         print(script.model_dump_json(indent=2))
         return 0
     setup_logging(settings.log_level)
-    logging.getLogger("t2h").debug("script %s", settings.operator.script or "(built in)")
+    logging.getLogger("t2h").debug("script %s", settings.script_operator.script or "(built in)")
     return ScriptedOperator(settings, script=script).run_forever()
 
 
