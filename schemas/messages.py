@@ -13,13 +13,7 @@ import pydantic
 from pydantic import Field, field_validator, model_validator
 
 from .codec import Message
-
-Id = Annotated[str, Field(pattern=r"^[a-z0-9_]{1,64}$")]
-Unit = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = tuple[Finite, Finite, Finite]
-Quat = tuple[Finite, Finite, Finite, Finite]
-Hand = Literal["left", "right"]
+from .types import Finite, Hand, Id, Quat, Unit, Vec3
 
 #: Bytes per pixel of each raw pixel format.
 PIXEL_FORMATS: dict[str, int] = {"bgr8": 3, "rgb8": 3, "gray8": 1}

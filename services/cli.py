@@ -39,7 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def usage() -> str:
     width = max(len(n) for n in COMMANDS)
-    lines = ["usage: t2h <command> [options]   (t2h <command> --help for its options)", "", "commands:"]
+    lines = ["usage: t2h <command> [options]   (t2h <command> --help for its options; t2h --version)", "",
+             "commands:"]
     lines += [f"  {n.ljust(width)}  {d}" for n, (_, d) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -48,6 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(usage())
+        return 0
+    if argv[0] in ("-V", "--version", "version"):
+        from t2h import __version__
+
+        print(f"t2h {__version__}")
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:

@@ -16,8 +16,7 @@ from t2h.schemas import keys
 from t2h.schemas.messages import OperatorCommand
 
 from .quest_client import QuestClient
-from .test_commander import Watch, speed_of, states
-from .util import Proc, free_port, wait_until
+from .util import Collector, Proc, free_port, speed_of, states, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(150)]
 ROBOT = "panda"
@@ -73,13 +72,13 @@ def loop(router, tmp_path):
         lp.stop()
 
 
-def _fresh(watch: Watch):
+def _fresh(watch: Collector):
     """The commander sees a fresh operator stream (the app -> bridge -> Zenoh -> commander path works)."""
     s = watch.last()
     return s is not None and s.last_command_age_ms is not None and s.last_command_age_ms < 100 and s
 
 
-def _arm(app: QuestClient, watch: Watch, **twist):
+def _arm(app: QuestClient, watch: Collector, **twist):
     app.set_inputs("right", lower=False, index=0.0, middle=0.0)
     wait_until(lambda: _fresh(watch), timeout=STARTUP, what="operator state through the bridge")
     time.sleep(0.2)  # the mapping must see A released once before a press counts
@@ -139,7 +138,7 @@ def test_app_deadman_moves_release_stops_and_killing_the_bridge_stops_within_the
 def test_app_index_closes_at_vg_and_release_stops(loop, zsession):
     lp = loop("commander.kinematic.gripper_start_width_m=0.06", "commander.safety.watchdog_timeout_ms=300")
     watch = states(zsession)
-    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    cmds = Collector(zsession, keys.robot_command(ROBOT), OperatorCommand)
     try:
         app = lp.connect_app()
         app.set_inputs("right", lower=False, index=0.0, middle=0.0)

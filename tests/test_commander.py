@@ -15,144 +15,26 @@ import time
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.codec import decode
 from t2h.schemas.messages import ControllerState, EStop, GraspTighten, Header, ObjectState, OperatorCommand, RobotState
 from t2h.services.command.commander.service import CommanderService, CommanderSettings
 
-from .util import T2H, Proc, wait_until
+from .util import (
+    LOADED_WATCHDOG_MS,
+    T2H,
+    Collector,
+    Operator,
+    Proc,
+    arm_deadman,
+    header,
+    put,
+    settle,
+    speed_of,
+    states,
+    wait_until,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
-LOADED_WATCHDOG_MS = 1000
-
-
-# ---- test-side helpers (also used by test_franky_sim and test_command_loop) ------------------------
-class Operator:
-    """Publishes one hand's ControllerState from a thread at ``rate_hz``; fields are set live."""
-
-    def __init__(self, session, hand: str = "right", rate_hz: float = 100.0, robot: str = ROBOT):
-        self.hand, self.rate_hz = hand, rate_hz
-        self.pub = session.declare_publisher(keys.controller_state(robot, hand), **keys.CONTROL.publisher_kwargs())
-        self.fields: dict = {}
-        self.seq = 0
-        self.sent = 0
-        self.last_sent = 0.0  # time.monotonic() of the last sample
-        self.max_gap_s = 0.0  # longest time between two samples (a loaded machine shows here)
-        self.running = threading.Event()
-        self.running.set()
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True, name=f"operator-{hand}")
-        self._t.start()
-
-    def set(self, **fields) -> None:
-        with self._lock:
-            self.fields.update(fields)
-
-    def release_all(self) -> None:
-        with self._lock:
-            self.fields = {}
-
-    def _run(self) -> None:
-        period = 1.0 / self.rate_hz
-        while not self._stop.wait(period):
-            if not self.running.is_set():
-                continue
-            with self._lock:
-                f = dict(self.fields)
-            msg = ControllerState(header=Header(seq=self.seq, stamp_ns=time.time_ns(), source="test_operator"),
-                                  hand=self.hand, app="test", **f)
-            self.pub.put(msg.encode())
-            self.seq += 1
-            self.sent += 1
-            now = time.monotonic()
-            if self.last_sent:
-                self.max_gap_s = max(self.max_gap_s, now - self.last_sent)
-            self.last_sent = now
-
-    def pause(self) -> float:
-        """Stop sending; returns the time of the last sample sent."""
-        self.running.clear()
-        time.sleep(2.0 / self.rate_hz)  # let a sample in flight finish
-        return self.last_sent
-
-    def resume(self) -> None:
-        self.last_sent = 0.0
-        self.running.set()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._t.join(2)
-        self.pub.undeclare()
-
-
-class Watch:
-    """Collects every decoded sample of one key with its arrival time (callbacks only append)."""
-
-    def __init__(self, session, key: str, model):
-        self.model = model
-        self.items: list[tuple[float, object]] = []
-        self._sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample) -> None:
-        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), self.model)))
-
-    def last(self):
-        return self.items[-1][1] if self.items else None
-
-    def since(self, t: float) -> list:
-        return [m for (ts, m) in list(self.items) if ts >= t]
-
-    def first_since(self, t: float, pred):
-        for ts, m in list(self.items):
-            if ts >= t and pred(m):
-                return ts, m
-        return None
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-
-def states(session, robot: str = ROBOT) -> Watch:
-    return Watch(session, keys.robot_state(robot), RobotState)
-
-
-def put(session, key: str, msg) -> None:
-    session.put(key, msg.encode())
-
-
-def header(seq: int = 0) -> Header:
-    return Header(seq=seq, stamp_ns=time.time_ns(), source="test")
-
-
-def settle(watch: Watch, secs: float = 0.3) -> RobotState:
-    """Wait ``secs`` and return the newest state (after the wait)."""
-    t = time.monotonic()
-    time.sleep(secs)
-    wait_until(lambda: watch.since(t), timeout=10, what="a fresh robot state")
-    return watch.last()
-
-
-def arm_deadman(op: Operator, watch: Watch, **twist) -> RobotState:
-    """Released first (the mapping's arming rule), then A held with the given twist -> teleop."""
-    op.set(button_a=False, linear_mps=(0.0, 0.0, 0.0), angular_radps=(0.0, 0.0, 0.0))
-    wait_until(lambda: (s := watch.last()) is not None and s.last_command_age_ms is not None
-               and s.last_command_age_ms < 100, timeout=15, what="commander sees the operator")
-    time.sleep(0.1)
-    op.set(button_a=True, **twist)
-    return wait_until(lambda: (s := watch.last()) is not None and s.mode == "teleop" and s, timeout=10,
-                      what="teleop mode")
-
-
-def speed_of(samples: list[RobotState], attr: str, index: int | None = None) -> float:
-    """Mean rate of change of a state field over the samples (by their header stamps)."""
-    assert len(samples) >= 2, f"only {len(samples)} states in the window"
-    a, b = samples[0], samples[-1]
-    va, vb = getattr(a, attr), getattr(b, attr)
-    if index is not None:
-        va, vb = va[index], vb[index]
-    dt = (b.header.stamp_ns - a.header.stamp_ns) / 1e9
-    return (vb - va) / dt
 
 
 # ---- fixtures ---------------------------------------------------------------------------------------
@@ -258,7 +140,7 @@ def test_limits_reapplied_whatever_the_sender_did(commander_factory, op, zsessio
     # A permissive mapping (as a misconfigured or hostile sender would do) cannot get past the safety limits.
     commander_factory("commander.mapping.v_lin_max_mps=1.5", "commander.mapping.v_ang_max_radps=2.5",
                       "commander.safety.max_linear_mps=0.1", "commander.safety.max_angular_radps=1.0")
-    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    cmds = Collector(zsession, keys.robot_command(ROBOT), OperatorCommand)
     try:
         arm_deadman(op, watch, linear_mps=(1.2, -1.4, 0.0), angular_radps=(2.4, 0.0, -2.0))
         t = time.monotonic()
@@ -546,7 +428,7 @@ def test_process_sigterm_while_moving_publishes_stopped(router, zsession, tmp_pa
     proc = Proc(["commander", "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}"], env=env,
                 log_path=tmp_path / "commander.log")
     watch = states(zsession)
-    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    cmds = Collector(zsession, keys.robot_command(ROBOT), OperatorCommand)
     op = Operator(zsession)
     try:
         wait_until(lambda: watch.last() is not None, timeout=30, what="first state from the process")

@@ -28,8 +28,7 @@ from t2h.schemas.messages import OperatorCommand
 from t2h.services.command.commander.backends.franky import FrankyBackend, FrankyConfig
 from t2h.services.command.commander.service import CommanderService, CommanderSettings
 
-from .test_commander import LOADED_WATCHDOG_MS, Operator, Watch, arm_deadman, settle, states
-from .util import ROOT, Proc, wait_until
+from .util import LOADED_WATCHDOG_MS, ROOT, Collector, Operator, Proc, arm_deadman, settle, states, wait_until
 
 pytestmark = [pytest.mark.franky, pytest.mark.integration, pytest.mark.timeout(180)]
 ROBOT = "panda"
@@ -246,7 +245,7 @@ def trace(franky_commander):
 
 
 def test_arm_moves_as_commanded_and_stops_on_release(franky_commander, trace, op, watch, zsession):
-    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    cmds = Collector(zsession, keys.robot_command(ROBOT), OperatorCommand)
     try:
         s0 = arm_deadman(op, watch, linear_mps=(0.03, -0.02, 0.0))
         assert s0.backend == "franky"
@@ -354,7 +353,7 @@ def test_commander_process_with_franky_backend_stops_on_sigterm(franky_sim, rout
 
 
 def test_gripper_closes_stops_opens_stops(franky_commander, op, watch, zsession):
-    cmds = Watch(zsession, keys.robot_command(ROBOT), OperatorCommand)
+    cmds = Collector(zsession, keys.robot_command(ROBOT), OperatorCommand)
     try:
         arm_deadman(op, watch)
         op.set(button_a=False)

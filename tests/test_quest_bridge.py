@@ -20,30 +20,13 @@ from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.service import open_session
 
 from .quest_client import QuestClient
-from .util import Proc, free_port, wait_until
+from .util import Collector, Proc, free_port, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
 WAIT = 20.0  # generous waits for a loaded machine; behaviour is asserted separately
 STARTUP = 60.0  # a process start (imports, Zenoh session) on a starved machine
 F32 = 1e-6   # the apps carry float32
-
-
-class States:
-    """Every ControllerState on one hand's key, decoded (the callback only appends)."""
-
-    def __init__(self, session, hand: str):
-        self.items: list[tuple[float, ControllerState]] = []
-        self._sub = session.declare_subscriber(keys.controller_state(ROBOT, hand), self._on)
-
-    def _on(self, sample) -> None:
-        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), ControllerState)))
-
-    def since(self, t: float) -> list[ControllerState]:
-        return [m for (ts, m) in list(self.items) if ts >= t]
-
-    def close(self) -> None:
-        self._sub.undeclare()
 
 
 class HapticsStandIn:
@@ -170,7 +153,7 @@ def haptics(router):
 
 @pytest.fixture
 def states(zsession):
-    s = {h: States(zsession, h) for h in ("left", "right")}
+    s = {h: Collector(zsession, keys.controller_state(ROBOT, h), ControllerState) for h in ("left", "right")}
     yield s
     for v in s.values():
         v.close()

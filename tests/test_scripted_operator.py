@@ -9,12 +9,11 @@ import time
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.codec import decode
 from t2h.schemas.messages import ControllerState
 from t2h.services.command.script_operator import service as scripted
 from t2h.services.command.script_operator.service import DEFAULT_SCRIPT, ConfigError, Segment, load_script, parse_script
 
-from .util import ROOT, T2H, Proc, wait_until
+from .util import ROOT, T2H, Collector, Proc, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
@@ -42,24 +41,9 @@ grip_trigger = 1.0
 """
 
 
-class States:
-    def __init__(self, session, hand):
-        self.items: list[tuple[float, ControllerState]] = []
-        self._sub = session.declare_subscriber(keys.controller_state(ROBOT, hand), self._on)
-
-    def _on(self, sample):
-        self.items.append((time.monotonic(), decode(sample.payload.to_bytes(), ControllerState)))
-
-    def msgs(self):
-        return [m for _, m in list(self.items)]
-
-    def close(self):
-        self._sub.undeclare()
-
-
 @pytest.fixture
 def states(zsession):
-    s = {h: States(zsession, h) for h in ("left", "right")}
+    s = {h: Collector(zsession, keys.controller_state(ROBOT, h), ControllerState) for h in ("left", "right")}
     yield s
     for v in s.values():
         v.close()

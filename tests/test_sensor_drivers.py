@@ -13,8 +13,9 @@ import pytest
 from t2h.services.runtime.clock import Clock
 from t2h.services.sensor.drivers.base import DriverError
 from t2h.services.sensor.drivers.digit import DigitDriver, find_digits, list_main, list_video_nodes
-from t2h.services.sensor.drivers.replay import RecordingWriter, ReplayDriver, read_index
+from t2h.services.sensor.drivers.replay import ReplayDriver
 from t2h.services.sensor.drivers.uvc import UvcDriver
+from t2h.services.tactile.recording import RecordingError, RecordingWriter, read_index
 
 # --------------------------------------------------------------------------------------------
 # A fake sysfs + udev tree, laid out like the kernel's (class links into devices/, device -> the
@@ -292,7 +293,7 @@ def test_recording_index(tmp_path):
     assert rows[2].stamp_ns - rows[0].stamp_ns == 100_000_000
     with pytest.raises(FileExistsError):
         RecordingWriter(tmp_path / "rec")
-    with pytest.raises(DriverError, match="not a recording"):
+    with pytest.raises(RecordingError, match="not a recording"):
         read_index(tmp_path)
 
 

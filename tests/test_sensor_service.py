@@ -2,7 +2,6 @@
 ``t2h sensor`` process, and the record -> replay round trip."""
 from __future__ import annotations
 
-import collections
 import json
 import signal
 import threading
@@ -13,44 +12,17 @@ import numpy as np
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.codec import decode
 from t2h.schemas.messages import Health, TactileFrame
 from t2h.services.runtime.images import frame_to_array
 from t2h.services.sensor.config import SensorSettings
 from t2h.services.sensor.drivers.base import RawFrame, TactileDriver
-from t2h.services.sensor.drivers.replay import read_index
 from t2h.services.sensor.service import SensorService
+from t2h.services.tactile.recording import read_index
 
-from .util import Proc, wait_until
+from .util import Collector, Proc, wait_until
 
 ROBOT = "panda"
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
-
-
-class Collector:
-    """Decodes every sample of a key expression (test side), thread-safe."""
-
-    def __init__(self, session, key: str, model):
-        self.model = model
-        self.lock = threading.Lock()
-        self.by_key: dict[str, list] = collections.defaultdict(list)
-        self.sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample) -> None:
-        msg = decode(sample.payload.to_bytes(), self.model)
-        with self.lock:
-            self.by_key[str(sample.key_expr)].append(msg)
-
-    def get(self, key: str) -> list:
-        with self.lock:
-            return list(self.by_key.get(key, []))
-
-    def count(self, key: str) -> int:
-        with self.lock:
-            return len(self.by_key.get(key, []))
-
-    def close(self) -> None:
-        self.sub.undeclare()
 
 
 def frame_key(sensor: str) -> str:
@@ -58,7 +30,7 @@ def frame_key(sensor: str) -> str:
 
 
 def latest_health(col: Collector, instance: str = "sensor") -> Health | None:
-    got = col.get(keys.health(ROBOT, "sensor", instance))
+    got = col.for_key(keys.health(ROBOT, "sensor", instance))
     return got[-1] if got else None
 
 
@@ -87,7 +59,7 @@ def test_frames_on_both_sensors(zsession, make_settings):
                    what="frames from both sensors")
     col.close()
     for sensor in ("left", "right"):
-        msgs = col.get(frame_key(sensor))
+        msgs = col.for_key(frame_key(sensor))
         assert all(m.sensor_id == sensor and (m.height, m.width) == (240, 320) for m in msgs)
         assert all(m.encoding == "raw" and m.pixel_format == "bgr8" for m in msgs)
         seqs = [m.header.seq for m in msgs]
@@ -104,7 +76,7 @@ def test_crop_left_px(zsession, make_settings):
     with running(SensorService(sim_settings(make_settings, 'sensor.ids=["left"]', "sensor.crop_left_px=100"))):
         wait_until(lambda: col.count(frame_key("left")) >= 3, what="cropped frames")
     col.close()
-    m = col.get(frame_key("left"))[-1]
+    m = col.for_key(frame_key("left"))[-1]
     assert (m.height, m.width) == (240, 220)
     assert frame_to_array(m).shape == (240, 220, 3)
 
@@ -117,8 +89,8 @@ def test_jpeg_stream(zsession, make_settings):
         wait_until(lambda: jpeg.count(jkey) >= 3 and raw.count(frame_key("left")) >= 3, what="jpeg and raw frames")
     jpeg.close()
     raw.close()
-    by_seq = {m.header.stamp_ns: m for m in raw.get(frame_key("left"))}
-    for m in jpeg.get(jkey):
+    by_seq = {m.header.stamp_ns: m for m in raw.for_key(frame_key("left"))}
+    for m in jpeg.for_key(jkey):
         assert m.encoding == "jpeg" and len(m.data) < 240 * 320 * 3
         img = frame_to_array(m)
         assert img.shape == (240, 320, 3)
@@ -264,7 +236,7 @@ def test_record_then_replay_bit_for_bit(router, zsession, make_settings, tmp_pat
     assert rc == 0, rec.output()
     assert "record:" in rec.output()  # progress on stderr
     rows = read_index(out)
-    published = {s: {m.header.seq: frame_to_array(m) for m in col.get(frame_key(s))} for s in ("left", "right")}
+    published = {s: {m.header.seq: frame_to_array(m) for m in col.for_key(frame_key(s))} for s in ("left", "right")}
     for s in ("left", "right"):
         mine = [r for r in rows if r.sensor_id == s]
         assert len(mine) == n
@@ -283,7 +255,7 @@ def test_record_then_replay_bit_for_bit(router, zsession, make_settings, tmp_pat
         wait_until(lambda: svc.stopping(), timeout=20, what="the replay to finish (loop off)")
     replayed.close()
     for s in ("left", "right"):
-        got = replayed.get(frame_key(s))
+        got = replayed.for_key(frame_key(s))
         want = [r for r in rows if r.sensor_id == s]
         assert len(got) >= n - 1
         assert len(want) == n

@@ -19,13 +19,12 @@ from pathlib import Path
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.codec import decode
 from t2h.schemas.messages import ControllerState, Header, RobotState
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.service import open_session
 from t2h.services.tools.wanproxy import WanProxy
 
-from .util import ROOT, Proc, free_port, wait_until
+from .util import ROOT, Collector, Proc, free_port, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 DELAY_MS, JITTER_MS = 40.0, 10.0
@@ -42,18 +41,6 @@ def make_certs(d: Path) -> None:
     (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth,clientAuth\n")
     run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
         "-days", "2", "-out", "router.pem", "-extfile", "ext.cnf")
-
-
-class Watch:
-    def __init__(self, session, robot="panda"):
-        self.states: list[tuple[int, RobotState]] = []
-        self.sub = session.declare_subscriber(keys.robot_state(robot), self._on)
-
-    def _on(self, sample):
-        self.states.append((time.time_ns(), decode(sample.payload.to_bytes(), RobotState)))
-
-    def last(self) -> RobotState | None:
-        return self.states[-1][1] if self.states else None
 
 
 class Operator:
@@ -105,12 +92,13 @@ def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
         robot_side = open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{robot_tcp}"]))
         operator_side = open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{op_tcp}"]))
         sessions += [robot_side, operator_side]
-        at_robot, at_operator = Watch(robot_side), Watch(operator_side)
+        at_robot = Collector(robot_side, keys.robot_state("panda"), RobotState, clock=time.time_ns)
+        at_operator = Collector(operator_side, keys.robot_state("panda"), RobotState, clock=time.time_ns)
         # robot state crosses the TLS link through the proxy
-        wait_until(lambda: at_operator.states, timeout=40, what="robot state at the operator site")
+        wait_until(lambda: at_operator.count(), timeout=40, what="robot state at the operator site")
         assert proxy.counters["connections"] >= 1 and proxy.counters["bytes"] > 0
         time.sleep(1.0)
-        lat_ms = sorted((rx - st.header.stamp_ns) / 1e6 for rx, st in at_operator.states[-50:])
+        lat_ms = sorted((rx - st.header.stamp_ns) / 1e6 for rx, st in list(at_operator.items)[-50:])
         assert lat_ms[len(lat_ms) // 2] >= DELAY_MS  # one link delay at least
         assert lat_ms[len(lat_ms) // 2] < DELAY_MS + JITTER_MS + 150
         # the operator drives the arm from across the link
@@ -134,8 +122,8 @@ def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
         assert abs(at_robot.last().position_m[0] - x_stop) < 1e-6  # stays stopped
         # the link comes back: routers reconnect and teleoperation resumes
         proxy.restore()
-        n = len(at_operator.states)
-        wait_until(lambda: len(at_operator.states) > n + 10, timeout=40, what="robot state across the restored link")
+        n = at_operator.count()
+        wait_until(lambda: at_operator.count() > n + 10, timeout=40, what="robot state across the restored link")
         op.a = False  # after a watchdog stop the deadman must be pressed again (mapping rule)
         wait_until(lambda: at_robot.last().last_command_age_ms is not None and at_robot.last().last_command_age_ms < 100,
                    timeout=20, what="controller state reaching the commander again")

@@ -1,23 +1,25 @@
-"""Helpers shared by the tests: free loopback ports, wait-until, child processes stopped by PID."""
+"""Helpers shared by the tests (the one module they come from): free loopback ports, wait-until, child
+processes stopped by PID, collectors, a test-side operator and the robot-state helpers."""
 from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable
 
+from t2h.schemas import keys
+from t2h.schemas.messages import ControllerState, Header, RobotState
+from t2h.services.runtime.collect import Collector
+from t2h.services.runtime.launcher import free_port
+
+__all__ = ["Collector", "free_port"]  # re-exported: tests take them from here
+
 ROOT = Path(__file__).resolve().parent.parent
 T2H = [sys.executable, "-m", "t2h"]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_until(pred: Callable[[], object], timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
@@ -66,28 +68,109 @@ class Proc:
         return self.log_path.read_text(errors="replace") if self.log_path else ""
 
 
-class Collector:
-    """Decodes every sample on a key into a list (test side; the callback only decodes and appends)."""
+# ---- the command path, test side (commander, franky-sim and command-loop tests) ----------------------
+ROBOT = "panda"
+#: Tests that are not about the watchdog widen it so that a loaded machine (several test suites at
+#: once on 2 cores) cannot trip it mid-test; the watchdog tests set the 100 ms default back.
+LOADED_WATCHDOG_MS = 1000
 
-    def __init__(self, session, key, model):
-        from t2h.schemas.codec import decode
 
-        self._decode = decode
-        self.items: list = []  # (time.monotonic() at arrival, message)
-        self.model = model
-        self._sub = session.declare_subscriber(key, self._on)
+class Operator:
+    """Publishes one hand's ControllerState from a thread at ``rate_hz``; fields are set live."""
 
-    def _on(self, sample):
-        self.items.append((time.monotonic(), self._decode(sample.payload.to_bytes(), self.model)))
+    def __init__(self, session, hand: str = "right", rate_hz: float = 100.0, robot: str = ROBOT):
+        self.hand, self.rate_hz = hand, rate_hz
+        self.pub = session.declare_publisher(keys.controller_state(robot, hand), **keys.CONTROL.publisher_kwargs())
+        self.fields: dict = {}
+        self.seq = 0
+        self.sent = 0
+        self.last_sent = 0.0  # time.monotonic() of the last sample
+        self.max_gap_s = 0.0  # longest time between two samples (a loaded machine shows here)
+        self.running = threading.Event()
+        self.running.set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True, name=f"operator-{hand}")
+        self._t.start()
 
-    def last(self):
-        return self.items[-1][1] if self.items else None
+    def set(self, **fields) -> None:
+        with self._lock:
+            self.fields.update(fields)
 
-    def since(self, t):
-        return [m for (ts, m) in self.items if ts >= t]
+    def release_all(self) -> None:
+        with self._lock:
+            self.fields = {}
 
-    def msgs(self):
-        return [m for _, m in self.items]
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        while not self._stop.wait(period):
+            if not self.running.is_set():
+                continue
+            with self._lock:
+                f = dict(self.fields)
+            msg = ControllerState(header=Header(seq=self.seq, stamp_ns=time.time_ns(), source="test_operator"),
+                                  hand=self.hand, app="test", **f)
+            self.pub.put(msg.encode())
+            self.seq += 1
+            self.sent += 1
+            now = time.monotonic()
+            if self.last_sent:
+                self.max_gap_s = max(self.max_gap_s, now - self.last_sent)
+            self.last_sent = now
 
-    def close(self):
-        self._sub.undeclare()
+    def pause(self) -> float:
+        """Stop sending; returns the time of the last sample sent."""
+        self.running.clear()
+        time.sleep(2.0 / self.rate_hz)  # let a sample in flight finish
+        return self.last_sent
+
+    def resume(self) -> None:
+        self.last_sent = 0.0
+        self.running.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.pub.undeclare()
+
+
+def states(session, robot: str = ROBOT) -> Collector[RobotState]:
+    return Collector(session, keys.robot_state(robot), RobotState)
+
+
+def put(session, key: str, msg) -> None:
+    session.put(key, msg.encode())
+
+
+def header(seq: int = 0) -> Header:
+    return Header(seq=seq, stamp_ns=time.time_ns(), source="test")
+
+
+def settle(watch: Collector, secs: float = 0.3) -> RobotState:
+    """Wait ``secs`` and return the newest state (after the wait)."""
+    t = time.monotonic()
+    time.sleep(secs)
+    wait_until(lambda: watch.since(t), timeout=10, what="a fresh robot state")
+    return watch.last()
+
+
+def arm_deadman(op: Operator, watch: Collector, **twist) -> RobotState:
+    """Released first (the mapping's arming rule), then A held with the given twist -> teleop."""
+    op.set(button_a=False, linear_mps=(0.0, 0.0, 0.0), angular_radps=(0.0, 0.0, 0.0))
+    wait_until(lambda: (s := watch.last()) is not None and s.last_command_age_ms is not None
+               and s.last_command_age_ms < 100, timeout=15, what="commander sees the operator")
+    time.sleep(0.1)
+    op.set(button_a=True, **twist)
+    return wait_until(lambda: (s := watch.last()) is not None and s.mode == "teleop" and s, timeout=10,
+                      what="teleop mode")
+
+
+def speed_of(samples: list[RobotState], attr: str, index: int | None = None) -> float:
+    """Mean rate of change of a state field over the samples (by their header stamps)."""
+    assert len(samples) >= 2, f"only {len(samples)} states in the window"
+    a, b = samples[0], samples[-1]
+    va, vb = getattr(a, attr), getattr(b, attr)
+    if index is not None:
+        va, vb = va[index], vb[index]
+    dt = (b.header.stamp_ns - a.header.stamp_ns) / 1e9
+    return (vb - va) / dt

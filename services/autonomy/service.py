@@ -12,16 +12,16 @@ autonomy deactivates and says so in its state.
 from __future__ import annotations
 
 import time
+from typing import ClassVar
 
 from pydantic import Field
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.codec import DecodeError
 from t2h.schemas.messages import (
     AutonomyEnable,
     AutonomyState,
     GraspTighten,
-    Header,
     RobotState,
     SensorContact,
     SlipEvent,
@@ -53,6 +53,7 @@ class AutonomyConfig(Frozen):
 
 
 class AutonomySettings(ServiceSettings):
+    section: ClassVar[str] = "autonomy"
     autonomy: AutonomyConfig = Field(default_factory=AutonomyConfig)
 
 
@@ -69,8 +70,7 @@ class AutonomyService(Service):
         self.contacts = {s: self.subscribe(keys.tactile_contact(self.robot, s), SensorContact, keys.STATE,
                                            cfg.contact_max_age_ms / 1000) for s in cfg.sensors}
         self.robot_in = self.subscribe(keys.robot_state(self.robot), RobotState, keys.STATE, cfg.robot_max_age_ms / 1000)
-        self.enable_in = self.subscribe(keys.autonomy_enable(self.robot), AutonomyEnable, keys.REQUEST)
-        self.enable_q = self.queryable(keys.autonomy_enable(self.robot))
+        self.enable_requests = self.requests(keys.autonomy_enable(self.robot), AutonomyEnable)
         self.out_tighten = self.publisher(keys.grasp_tighten(self.robot), keys.REQUEST)
         self.out_slip = self.publisher(keys.slip_event(self.robot), keys.EVENT)
         self.out_state = self.publisher(keys.autonomy_state(self.robot), keys.STATE)
@@ -90,35 +90,20 @@ class AutonomyService(Service):
         Queries are answered at the end of the step (:meth:`answer`), so the reply carries the state
         after the request *and* the input freshness have been taken into account.
         """
-        for rec in self.enable_in.take():
-            self.apply(rec.msg.action)
         pending = []
-        while True:
-            q = self.enable_q.try_recv()
-            if q is None:
-                break
-            self.counters.inc("msgs_in")
-            raw = q.payload.to_bytes() if q.payload is not None else b""
-            if raw:
-                try:
-                    self.apply(decode(raw, AutonomyEnable).action)
-                except DecodeError as exc:
-                    self.decode_error(keys.autonomy_enable(self.robot), exc)
-                    q.reply_err(f"bad AutonomyEnable: {exc}".encode())
-                    q.drop()
-                    continue
-            pending.append(q)
+        for req in self.enable_requests.take():
+            if req.msg is not None:
+                self.apply(req.msg.action)
+            if req.is_query:
+                pending.append(req)
         return pending
 
     def answer(self, queries: list) -> None:
         if not queries:
             return
-        payload = self.state_message().encode()
-        for q in queries:
-            try:
-                q.reply(keys.autonomy_enable(self.robot), payload)
-            finally:
-                q.drop()
+        msg = self.state_message()
+        for req in queries:
+            req.reply(msg)
 
     def freshness(self) -> tuple[bool, str]:
         stale = [f"{s} frames" for s, i in self.frames.items() if i.fresh() is None]
@@ -204,29 +189,23 @@ class AutonomyService(Service):
 
 def control_main(action: str, argv: list[str]) -> int:
     """``t2h autonomy enable|disable|toggle|status``: ask the running autonomy service (a Zenoh query)."""
-    import sys
 
-    from t2h.services.runtime.cli import parse_settings, settings_parser, tool_session
+    from t2h.services.runtime.cli import ask, parse_settings, settings_parser, tool_header
 
     prog = f"t2h autonomy {action}"
     p = settings_parser(prog, f"{action} the slip-prevention autonomy of a running `t2h autonomy`",
                         ServiceSettings, None)
     p.add_argument("--timeout", type=float, default=3.0, help="query timeout [s]")
     args, settings = parse_settings(p, ServiceSettings, argv)
-    payload = b"" if action == "status" else AutonomyEnable(
-        header=Header(seq=0, stamp_ns=time.time_ns(), source="t2h_autonomy_cli"), action=action).encode()
-    with tool_session(prog, settings, args.timeout) as session:
-        replies = list(session.get(keys.autonomy_enable(settings.robot), payload=payload, timeout=args.timeout))
-    for r in replies:
-        if r.ok is not None:
-            st = decode(r.ok.payload.to_bytes(), AutonomyState)
-            print(f"autonomy: {'enabled' if st.enabled else 'disabled'}, state {st.state}, #slip {st.slip_count}, "
-                  f"zeta {st.zeta:.3f}, grasp {st.grasp_id}; {st.message}")
-            if action == "status":
-                return 0
-            return 0 if st.enabled == (action == "enable") or action == "toggle" else 1
-    print(f"t2h autonomy {action}: no autonomy service answered (robot {settings.robot!r})", file=sys.stderr)
-    return 1
+    req = None if action == "status" else AutonomyEnable(header=tool_header("t2h_autonomy_cli"), action=action)
+    st = ask(prog, settings, keys.autonomy_enable(settings.robot), req, AutonomyState, args.timeout, who="autonomy service")
+    if st is None:
+        return 1
+    print(f"autonomy: {'enabled' if st.enabled else 'disabled'}, state {st.state}, #slip {st.slip_count}, "
+          f"zeta {st.zeta:.3f}, grasp {st.grasp_id}; {st.message}")
+    if action == "status":
+        return 0
+    return 0 if st.enabled == (action == "enable") or action == "toggle" else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,7 +1,7 @@
 """Settings of ``t2h haptics`` (table ``[haptics]``). Defaults are the paper's parameters."""
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field, field_validator
 
@@ -43,4 +43,5 @@ class HapticsConfig(Frozen):
 
 
 class HapticsSettings(ServiceSettings):
+    section: ClassVar[str] = "haptics"
     haptics: HapticsConfig = Field(default_factory=HapticsConfig)

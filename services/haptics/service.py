@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.codec import DecodeError
 from t2h.schemas.messages import (
     CalibrationRequest,
     CalibrationStatus,
@@ -62,8 +62,7 @@ class HapticsService(Service):
         max_age = cfg.frame_max_age_ms / 1000.0
         self.tracks = [SensorTrack(s, self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, max_age))
                        for s in cfg.sensors]
-        self.requests = self.subscribe(keys.calibrate(self.robot), CalibrationRequest, keys.REQUEST)
-        self.calib_query = self.queryable(keys.calibrate(self.robot))
+        self.cal_requests = self.requests(keys.calibrate(self.robot), CalibrationRequest)
         self.out_feedback = self.publisher(keys.haptic_feedback(self.robot), keys.FEEDBACK)
         self.out_status = self.publisher(keys.calibration_status(self.robot), keys.EVENT)
         self.out_contact = {t.sensor_id: self.publisher(keys.tactile_contact(self.robot, t.sensor_id), keys.STATE)
@@ -158,33 +157,16 @@ class HapticsService(Service):
 
     def finish_queries(self, state: str) -> None:
         msg = self.status_message(state)
-        for q in self.pending_queries:
-            try:
-                q.reply(keys.calibrate(self.robot), msg.encode())
-            finally:
-                q.drop()
+        for req in self.pending_queries:
+            req.reply(msg)
         self.pending_queries.clear()
 
     def handle_requests(self) -> None:
-        for rec in self.requests.take():
-            self.start_calibration(list(rec.msg.sensors), rec.msg.reason or "request")
-        while True:
-            q = self.calib_query.try_recv()
-            if q is None:
-                break
-            self.counters.inc("msgs_in")
-            sensors: list[str] = []
-            reason = "query"
-            if q.payload is not None and len(q.payload.to_bytes()) > 0:
-                try:
-                    req = decode(q.payload.to_bytes(), CalibrationRequest)
-                    sensors, reason = list(req.sensors), req.reason or "query"
-                except DecodeError as exc:
-                    self.decode_error(keys.calibrate(self.robot), exc)
-                    q.reply_err(f"bad CalibrationRequest: {exc}".encode())
-                    q.drop()
-                    continue
-            self.pending_queries.append(q)
+        for req in self.cal_requests.take():
+            sensors = list(req.msg.sensors) if req.msg is not None else []
+            reason = (req.msg.reason if req.msg is not None else "") or ("query" if req.is_query else "request")
+            if req.is_query:
+                self.pending_queries.append(req)  # answered when this calibration has finished
             self.start_calibration(sensors, reason)
         if self.calib_wanted and all(t.last_frame_wall is not None for t in self.tracks):
             self.calib_wanted = False

@@ -7,6 +7,8 @@ import os
 import sys
 from typing import Callable
 
+from t2h.schemas.messages import Header
+
 from .config import ConfigError, describe, load_settings
 
 LOG_FORMAT = "%(asctime)s %(levelname).1s %(name)s: %(message)s"
@@ -70,3 +72,53 @@ def tool_session(prog: str, settings, timeout_s: float):
     except Exception as exc:  # zenoh raises its ZError (not a stable exported type) when no router answers
         print(f"{prog}: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
         raise SystemExit(1) from None
+
+
+def tool_header(source: str) -> Header:
+    """The header of a one-shot command's request (its own source id, sequence 0, wall-clock stamp)."""
+    import time
+
+    return Header(seq=0, stamp_ns=time.time_ns(), source=source)
+
+
+def ask(prog: str, settings, key: str, request, reply_model, timeout_s: float, who: str = "service",
+        while_waiting: Callable[[], None] | None = None, session=None):
+    """Send one request as a Zenoh query and return the first valid reply (a ``reply_model``), or
+    None after printing why there was none (nobody answered, an error reply, an undecodable reply).
+
+    ``request``: a message, or None for a status query (empty payload); ``who`` names the service
+    that should answer (for the message when none does). ``while_waiting`` is called about five
+    times a second until the reply arrives (a progress line). ``session``: an open session to use
+    (else one is opened, and closed again, for this request)."""
+    import contextlib
+    import threading
+
+    from t2h.schemas.codec import DecodeError, decode
+
+    payload = request.encode() if request is not None else b""
+    box: dict = {}
+    own = session is None
+    with (tool_session(prog, settings, min(timeout_s, 5.0)) if own else contextlib.nullcontext(session)) as session:
+        replies = session.get(key, payload=payload, timeout=timeout_s)
+        done = threading.Event()
+
+        def collect() -> None:
+            for r in replies:
+                if r.ok is not None:
+                    try:
+                        box["reply"] = decode(r.ok.payload.to_bytes(), reply_model)
+                    except DecodeError as exc:
+                        box["error"] = f"undecodable reply: {exc}"
+                    break
+                box["error"] = "error reply: " + r.err.payload.to_string()[:300]
+            done.set()
+
+        threading.Thread(target=collect, name="ask", daemon=True).start()
+        while not done.wait(0.2):
+            if while_waiting is not None:
+                while_waiting()
+    if "reply" in box:
+        return box["reply"]
+    why = box.get("error") or f"no {who} answered within {timeout_s:g} s (is it running?)"
+    print(f"{prog}: {why} (robot {settings.robot!r}, router {', '.join(settings.zenoh.connect)})", file=sys.stderr)
+    return None

@@ -50,22 +50,35 @@ class Clock:
 
 
 class Ticker:
-    """Fixed-rate loop timing in simulated time; counts overruns (a step longer than its period)."""
+    """Fixed-rate loop timing in simulated time.
 
-    def __init__(self, clock: Clock, rate_hz: float):
+    Counts overruns (a tick that came after its period had already passed) and the worst lateness,
+    while the loop runs: a service's health reports both live, so an overloaded loop shows itself
+    before it exits. ``stop``: the event that ends the waits (a service's own, see
+    :meth:`Service.ticker`).
+    """
+
+    def __init__(self, clock: Clock, rate_hz: float, stop: threading.Event | None = None):
         if not rate_hz > 0:
             raise ValueError("rate must be > 0")
         self.clock = clock
+        self.rate_hz = rate_hz
         self.period_wall = 1.0 / rate_hz / clock.speed
         self.next = time.monotonic() + self.period_wall
+        self.stop = stop if stop is not None else threading.Event()
+        self.ticks = 0
         self.overruns = 0
+        self.worst_late_s = 0.0  # simulated seconds a tick came late, worst so far
 
-    def wait(self, stop: threading.Event) -> bool:
-        """Wait for the next tick; return True if ``stop`` is set."""
+    def wait(self, stop: threading.Event | None = None) -> bool:
+        """Wait for the next tick; return True if the stop event is set."""
+        stop = stop if stop is not None else self.stop
         now = time.monotonic()
         delay = self.next - now
+        self.ticks += 1
         if delay < 0:
             self.overruns += 1
+            self.worst_late_s = max(self.worst_late_s, -delay * self.clock.speed)
             # Skip the missed ticks instead of bursting to catch up.
             missed = int(-delay / self.period_wall) + 1
             self.next += missed * self.period_wall

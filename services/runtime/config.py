@@ -2,7 +2,10 @@
 
 One TOML file can configure a whole deployment: top-level keys (``robot``, ``instance``,
 ``[zenoh]``, ``[clock]``) are shared, and each service reads its own table (``[haptics]``,
-``[sensor]``, ...) and ignores the other services' tables.
+``[sensor]``, ...) and ignores the other services' tables. Each service declares its table: its
+settings model names it (:attr:`ServiceSettings.section`) and the package registers the model
+under that name (entry points ``t2h.settings`` in pyproject.toml), so :func:`known_sections`
+knows every service's table without this module naming any.
 
 Environment variables: ``T2H_<PATH>`` with ``__`` between levels, e.g. ``T2H_ZENOH__MODE=client``,
 ``T2H_HAPTICS__ALPHA=500``. Command line: ``--set haptics.alpha=500``. Values are parsed as TOML
@@ -16,17 +19,30 @@ import os
 import tomllib
 import typing
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
-#: Tables a service ignores in a shared deployment file because they belong to other services.
-SERVICE_SECTIONS = {
-    "sensor", "haptics", "quest_bridge", "commander", "autonomy", "world", "script_operator", "sim_operator", "press",
-    "experiment",
-    "demo", "router", "up",
-}
+SETTINGS_ENTRY_POINTS = "t2h.settings"
+
+
+def known_sections() -> dict[str, str]:
+    """Every installed service's table name -> where its settings model is (``module:Class``)."""
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.value for ep in entry_points(group=SETTINGS_ENTRY_POINTS)}
+
+
+def settings_model(section: str) -> type["ServiceSettings"]:
+    """The settings model of the service whose table is ``section`` (imports its module)."""
+    import importlib
+
+    where = known_sections().get(section)
+    if where is None:
+        raise ConfigError(f"no service has a [{section}] table")
+    module, _, name = where.partition(":")
+    return getattr(importlib.import_module(module), name)
 
 
 class Frozen(BaseModel):
@@ -65,7 +81,10 @@ class ClockConfig(Frozen):
 
 
 class ServiceSettings(Frozen):
-    """Settings shared by every service."""
+    """Settings shared by every service. A service's model adds its own table as one field and
+    names it in ``section``."""
+
+    section: ClassVar[str | None] = None
 
     robot: str = Field("panda", pattern=r"^[a-z0-9_]{1,64}$", description="robot id (first key chunk after t2h/)")
     instance: str = Field("", pattern=r"^[a-z0-9_]{0,64}$", description="instance id; default = service name")
@@ -119,13 +138,15 @@ def load_settings(
             raise ConfigError(f"config file {path} not found") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"config file {path}: {exc}") from None
+        others = None
         for key, value in raw.items():
             if key in fields:
                 data[key] = value
-            elif key in SERVICE_SECTIONS:
+                continue
+            others = known_sections() if others is None else others
+            if key in others and isinstance(value, dict):
                 continue  # another service's table
-            else:
-                raise ConfigError(f"config file {path}: unknown key {key!r}")
+            raise ConfigError(f"config file {path}: unknown key {key!r}")
     env = os.environ if env is None else env
     for name, raw_value in sorted(env.items()):
         if not name.startswith("T2H_") or name in ("T2H_CONFIG",):

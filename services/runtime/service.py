@@ -19,7 +19,7 @@ import logging
 import signal
 import threading
 import time
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import zenoh
 
@@ -27,9 +27,12 @@ from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError, Message, decode
 from t2h.schemas.messages import Header, Health
 
-from .clock import Clock
+from .clock import Clock, Ticker
 from .config import ServiceSettings, ZenohConfig, dump
 from .stats import Counters, LatencyWindow
+
+if TYPE_CHECKING:
+    from .requests import Requests
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("t2h")
@@ -184,6 +187,7 @@ class Service:
         self.session: zenoh.Session | None = session
         self._inputs: list[Input] = []
         self._outputs: list[Output] = []
+        self._tickers: list[Ticker] = []
         self._decls: list[Any] = []
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -209,6 +213,20 @@ class Service:
         q = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(depth))
         self._decls.append(q)
         return q
+
+    def requests(self, key: str, model: type[M], depth: int = 16) -> "Requests[M]":
+        """A request key served twice: as a subscriber (fire and forget) and as a queryable (ask
+        and wait for the answer). Read both from the loop with :meth:`Requests.take`."""
+        from .requests import Requests
+
+        return Requests(self, key, model, depth)
+
+    def ticker(self, rate_hz: float) -> Ticker:
+        """A fixed-rate ticker on the service clock that ends with the service; its overruns and
+        worst lateness are reported in health while the loop runs."""
+        t = Ticker(self.clock, rate_hz, self._stop)
+        self._tickers.append(t)
+        return t
 
     def latency_window(self, name: str) -> LatencyWindow:
         return self.latency.setdefault(name, LatencyWindow())
@@ -239,6 +257,11 @@ class Service:
     # ---- helpers for loops ---------------------------------------------------------------
     def stopping(self) -> bool:
         return self._stop.is_set()
+
+    @property
+    def stop_event(self) -> threading.Event:
+        """Set when the service stops: for the worker threads a service runs beside its loop."""
+        return self._stop
 
     def wait(self, sim_s: float) -> bool:
         """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping."""
@@ -319,6 +342,9 @@ class Service:
         extra_c, extra_l = self.health_extra()
         counters.update(extra_c)
         lat: dict[str, float] = {}
+        if self._tickers:
+            counters["loop_overruns"] = counters.get("loop_overruns", 0) + sum(t.overruns for t in self._tickers)
+            lat["loop_worst_late_ms"] = round(max(t.worst_late_s for t in self._tickers) * 1000.0, 3)
         for name, win in self.latency.items():
             for stat, v in win.summary().items():
                 lat[f"{name}_{stat}"] = v

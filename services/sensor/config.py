@@ -1,7 +1,7 @@
 """Settings of ``t2h sensor`` (table ``[sensor]``)."""
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field, field_validator
 
@@ -69,4 +69,5 @@ class SensorConfig(Frozen):
 
 
 class SensorSettings(ServiceSettings):
+    section: ClassVar[str] = "sensor"
     sensor: SensorConfig = Field(default_factory=SensorConfig)

@@ -181,11 +181,11 @@ class SensorService(Service):
             self.channels.append(SensorChannel(self, sid))
 
     def loop(self) -> None:
-        threads = [threading.Thread(target=ch.run, args=(self._stop,), name=f"sensor-{ch.sensor_id}", daemon=True)
+        threads = [threading.Thread(target=ch.run, args=(self.stop_event,), name=f"sensor-{ch.sensor_id}", daemon=True)
                    for ch in self.channels]
         for t in threads:
             t.start()
-        while not self._stop.wait(0.1):
+        while not self.stop_event.wait(0.1):
             self.flags = [f for ch in self.channels for f in ch.flags()]
             if all(not t.is_alive() for t in threads):
                 break  # every replay finished

@@ -35,11 +35,10 @@ import math
 import random
 from dataclasses import dataclass, field, replace
 
+from t2h.schemas.types import Quat, Vec3
+
 from .objects import REF_COMPRESSION_M, ObjectSpec
 from .scene import Scene
-
-Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
 
 GRAVITY = 9.81
 

@@ -7,14 +7,13 @@ scripted source for the first demo and for tests.
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
 from t2h.schemas import keys
 from t2h.schemas.messages import SimContact
 from t2h.services.runtime.cli import run_service
-from t2h.services.runtime.clock import Ticker
 from t2h.services.runtime.config import Frozen, ServiceSettings
 from t2h.services.runtime.service import Service
 
@@ -36,6 +35,7 @@ class PressConfig(Frozen):
 
 
 class PressSettings(ServiceSettings):
+    section: ClassVar[str] = "press"
     press: PressConfig = Field(default_factory=PressConfig)
 
 
@@ -68,9 +68,9 @@ class PressService(Service):
         self.done = False
 
     def loop(self) -> None:
-        tick = Ticker(self.clock, self.cfg.rate_hz)
+        tick = self.ticker(self.cfg.rate_hz)
         t0 = self.clock.monotonic()
-        while not tick.wait(self._stop):
+        while not tick.wait():
             d = depth_at(self.cfg, self.clock.monotonic() - t0)
             if d is None:
                 self.done = True
@@ -80,7 +80,6 @@ class PressService(Service):
             for s, out in self.outs.items():
                 out.put(SimContact(header=out.header(), sensor_id=s, depth_m=d, radius_m=self.cfg.radius_mm / 1000.0,
                                    shape=self.cfg.shape, object_id="press"))
-        self.counters.inc("loop_overruns", tick.overruns)
 
 
 def main(argv: list[str] | None = None) -> int:

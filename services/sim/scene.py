@@ -25,9 +25,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .objects import ObjectSpec
+from t2h.schemas.types import Vec3
 
-Vec3 = tuple[float, float, float]
+from .objects import ObjectSpec
 
 #: Gripper pointing straight down (a top-down grasp, fingers closing along the base y axis).
 TOP_DOWN_XYZW: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)

@@ -24,14 +24,13 @@ published as they are, and the health message carries the flag ``robot_state:sta
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field, field_validator
 
 from t2h.schemas import keys
 from t2h.schemas.messages import ObjectState, RobotState, SimContact
 from t2h.services.runtime.cli import run_service
-from t2h.services.runtime.clock import Ticker
 from t2h.services.runtime.config import Frozen, ServiceSettings
 from t2h.services.runtime.service import Service
 
@@ -73,6 +72,7 @@ class WorldConfig(Frozen):
 
 
 class WorldSettings(ServiceSettings):
+    section: ClassVar[str] = "world"
     world: WorldConfig = Field(default_factory=WorldConfig)
 
 
@@ -163,15 +163,14 @@ class WorldService(Service):
         return stepped
 
     def loop(self) -> None:
-        tick = Ticker(self.clock, self.cfg.rate_hz)
+        tick = self.ticker(self.cfg.rate_hz)
         max_dt = 5.0 / self.cfg.rate_hz
         last = self.clock.monotonic()
         self.publish()
-        while not tick.wait(self._stop):
+        while not tick.wait():
             now = self.clock.monotonic()
             dt, last = min(now - last, max_dt), now
             self.cycle(dt)
-        self.counters.inc("loop_overruns", tick.overruns)
 
     def health_extra(self):
         e = self.world.events

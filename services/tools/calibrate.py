@@ -10,13 +10,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
-import time
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, decode
-from t2h.schemas.messages import CalibrationRequest, CalibrationStatus, Header
-from t2h.services.runtime.cli import parse_settings, settings_parser, tool_session
+from t2h.schemas.messages import CalibrationRequest, CalibrationStatus
+from t2h.services.runtime.cli import ask, parse_settings, settings_parser, tool_header, tool_session
+from t2h.services.runtime.collect import Collector
 from t2h.services.runtime.config import ServiceSettings
 
 
@@ -39,55 +37,25 @@ def render_progress(st: CalibrationStatus) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args, settings = parse_settings(build_parser(), ServiceSettings, argv)
-    req = CalibrationRequest(header=Header(seq=0, stamp_ns=time.time_ns(), source="t2h_calibrate"),
-                             sensors=list(args.sensors), reason="t2h calibrate")
-    last: list[CalibrationStatus] = []
-    lock = threading.Lock()
-
-    def on_status(sample) -> None:
-        try:
-            st = decode(sample.payload.to_bytes(), CalibrationStatus)
-        except DecodeError:
-            return
-        with lock:
-            last[:] = [st]
-
+    req = CalibrationRequest(header=tool_header("t2h_calibrate"), sensors=list(args.sensors), reason="t2h calibrate")
     tty = sys.stderr.isatty()
-    with tool_session("t2h calibrate", settings, min(args.timeout, 5.0)) as session:
-        sub = session.declare_subscriber(keys.calibration_status(settings.robot), on_status)
-        replies = session.get(keys.calibrate(settings.robot), payload=req.encode(), timeout=args.timeout)
-        result: CalibrationStatus | None = None
-        error = ""
-        done = threading.Event()
+    shown: list[CalibrationStatus] = []
 
-        def collect() -> None:
-            nonlocal result, error
-            for r in replies:
-                if r.ok is not None:
-                    try:
-                        result = decode(r.ok.payload.to_bytes(), CalibrationStatus)
-                    except DecodeError as exc:
-                        error = f"undecodable reply: {exc}"
-                    break
-                error = "error reply from the haptics service"
-            done.set()
+    def show_progress(status: Collector[CalibrationStatus]) -> None:
+        st = status.last()
+        if st is None or args.quiet or (shown and st is shown[-1]):
+            return
+        line = render_progress(st)
+        print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+        shown[:] = [st]
 
-        t = threading.Thread(target=collect, daemon=True)
-        t.start()
-        shown = None
-        while not done.wait(0.2):
-            with lock:
-                st = last[0] if last else None
-            if st is not None and st is not shown and not args.quiet:
-                line = render_progress(st)
-                print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
-                shown = st
-        if tty and shown is not None:
-            print(file=sys.stderr)
-        sub.undeclare()
+    with tool_session("t2h calibrate", settings, min(args.timeout, 5.0)) as session, \
+            Collector(session, keys.calibration_status(settings.robot), CalibrationStatus, keep=1) as status:
+        result = ask("t2h calibrate", settings, keys.calibrate(settings.robot), req, CalibrationStatus, args.timeout,
+                     who="haptics service", while_waiting=lambda: show_progress(status), session=session)
+    if tty and shown:
+        print(file=sys.stderr)
     if result is None:
-        print(f"t2h calibrate: {error or 'no haptics service answered within the timeout'} "
-              f"(robot {settings.robot!r}; is `t2h haptics` running on the same router?)", file=sys.stderr)
         return 1
     etas = ", ".join(f"{sid} eta={sc.eta:.4f}" for sid, sc in sorted(result.sensors.items()) if sc.eta is not None)
     print(f"calibration {result.calibration_id}: {result.state}; {etas}; {result.message}")

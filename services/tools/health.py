@@ -31,14 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args, settings = parse_settings(build_parser(), ServiceSettings, argv)
-    prefix = f"t2h/{settings.robot}/alive/"
+    prefix = keys.alive_prefix(settings.robot)
     alive: dict[str, list[str]] = {}
     with tool_session("t2h health", settings, args.timeout) as session:
         if args.router:
             routers = list(session.info.routers_zid())
             print(f"routers: {', '.join(str(z) for z in routers) or 'none'}")
             return 0 if routers else 1
-        for reply in session.liveliness().get(f"{prefix}**", timeout=args.timeout):
+        for reply in session.liveliness().get(keys.alive_all(settings.robot), timeout=args.timeout):
             if reply.ok is None:
                 continue
             rest = str(reply.ok.key_expr)[len(prefix):].split("/")

@@ -3,7 +3,7 @@
 Subscribes to ``t2h/<robot>/tactile/<sensor>/frame`` (or ``.../jpeg`` with ``record.stream=jpeg``)
 for each sensor in ``record.sensors`` and writes every frame it receives as a PNG plus one row of
 ``index.csv`` (sensor id, frame index, seq, acquisition stamp ns, file); the format is described in
-:mod:`services.sensor.drivers.replay`. It stops after ``record.duration_s`` (simulated seconds), once
+:mod:`t2h.services.tactile.recording`. It stops after ``record.duration_s`` (simulated seconds), once
 every sensor has ``record.frames`` frames, or on SIGINT/SIGTERM, and always leaves a valid
 recording (rows are written after their PNG, the metadata on exit). Progress goes to stderr.
 
@@ -21,7 +21,7 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import cv2
 from pydantic import Field, field_validator
@@ -33,7 +33,7 @@ from t2h.services.runtime.cli import settings_parser, setup_logging
 from t2h.services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
 from t2h.services.runtime.images import frame_to_array
 from t2h.services.runtime.service import Service
-from t2h.services.sensor.drivers.replay import RecordingWriter
+from t2h.services.tactile.recording import RecordingWriter
 
 
 class RecordConfig(Frozen):
@@ -57,6 +57,7 @@ class RecordConfig(Frozen):
 
 
 class RecordSettings(ServiceSettings):
+    section: ClassVar[str] = "record"
     record: RecordConfig = Field(default_factory=RecordConfig)
 
 

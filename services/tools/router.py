@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+from typing import ClassVar
 
 from pydantic import Field
 
@@ -34,6 +35,7 @@ class RouterConfig(Frozen):
 
 
 class RouterSettings(ServiceSettings):
+    section: ClassVar[str] = "router"
     router: RouterConfig = Field(default_factory=RouterConfig)
 
 

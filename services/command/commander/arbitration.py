@@ -20,12 +20,12 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from t2h.schemas.messages import GraspTighten
+from t2h.schemas.types import Vec3
 from t2h.services.runtime.config import Frozen
 
-from .mapping import ZERO, GripperIntent, TeleopCommand, Vec3
+from .mapping import ZERO, GripperIntent, TeleopCommand
 
 Mode = Literal["idle", "teleop", "watchdog", "estop", "stopped", "error"]
-FiniteVec3 = tuple[float, float, float]
 
 
 class SafetyConfig(Frozen):
@@ -36,9 +36,9 @@ class SafetyConfig(Frozen):
     max_linear_mps: float = Field(0.1, gt=0, le=1.7, description="hard per-component linear limit [m/s] (paper: 0.1)")
     max_angular_radps: float = Field(1.0, gt=0, le=2.5, description="hard per-component angular limit [rad/s] (paper: 1)")
     max_gripper_speed_mps: float = Field(0.1, gt=0, le=0.2, description="hard gripper speed limit [m/s] (Franka Hand)")
-    workspace_min_m: FiniteVec3 = Field(
+    workspace_min_m: Vec3 = Field(
         (0.2, -0.5, 0.02), description="workspace box, lower corner in the base frame [m] (Panda table space)")
-    workspace_max_m: FiniteVec3 = Field(
+    workspace_max_m: Vec3 = Field(
         (0.8, 0.5, 0.8), description="workspace box, upper corner in the base frame [m]")
     rearm_after_watchdog: bool = Field(
         True, description="after a watchdog stop, held controls must be released and pressed again")

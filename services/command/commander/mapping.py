@@ -29,10 +29,10 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 
 from t2h.schemas.messages import ControllerState
+from t2h.schemas.types import ZERO3, Vec3
 from t2h.services.runtime.config import Frozen
 
-Vec3 = tuple[float, float, float]
-ZERO: Vec3 = (0.0, 0.0, 0.0)
+ZERO: Vec3 = ZERO3
 GripperIntent = Literal["none", "close", "open", "stop"]
 
 #: Controls a toggle can be bound to: ``<hand>.<control>``.

@@ -25,26 +25,23 @@ import dataclasses
 import math
 import sys
 import time
-from typing import Literal
+from typing import ClassVar, Literal
 
 import zenoh
 from pydantic import Field, model_validator
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, decode
 from t2h.schemas.messages import (
     AutonomyEnable,
     CalibrationRequest,
     ControllerState,
     EStop,
     GraspTighten,
-    Header,
     ObjectState,
     OperatorCommand,
     RobotState,
 )
-from t2h.services.runtime.cli import parse_settings, run_service, settings_parser, setup_logging, tool_session
-from t2h.services.runtime.clock import Ticker
+from t2h.services.runtime.cli import ask, parse_settings, run_service, settings_parser, setup_logging, tool_header
 from t2h.services.runtime.config import Frozen, ServiceSettings
 from t2h.services.runtime.service import Service
 
@@ -79,12 +76,12 @@ class CommanderConfig(Frozen):
 
 
 class CommanderSettings(ServiceSettings):
+    section: ClassVar[str] = "commander"
     commander: CommanderConfig = Field(default_factory=CommanderConfig)
 
 
 #: Controller samples are all kept (not just the newest): the mapping's window and button edges
 #: need every sample, and several can arrive within one control cycle.
-CONTROLLER_QOS = dataclasses.replace(keys.CONTROL, buffer="fifo", depth=64)
 
 _ZERO = (0.0, 0.0, 0.0)
 
@@ -118,11 +115,10 @@ class CommanderService(Service):
         hands = {cfg.mapping.hand}
         if cfg.mapping.toggle_binding is not None:
             hands.add(cfg.mapping.toggle_binding[0])
-        self.ctl = {h: self.subscribe(keys.controller_state(robot, h), ControllerState, CONTROLLER_QOS, self.watchdog_s)
+        self.ctl = {h: self.subscribe(keys.controller_state(robot, h), ControllerState, keys.CONTROL_FIFO, self.watchdog_s)
                     for h in sorted(hands)}
         self.tighten_in = self.subscribe(keys.grasp_tighten(robot), GraspTighten, keys.REQUEST)
-        self.estop_in = self.subscribe(keys.estop(robot), EStop, keys.REQUEST)
-        self.estop_query = self.queryable(keys.estop(robot))
+        self.estop_requests = self.requests(keys.estop(robot), EStop)
         self.object_in = None
         if cfg.backend == "kinematic" and cfg.follow_world:
             self.object_in = self.subscribe(keys.sim_object(robot), ObjectState, keys.STATE, cfg.object_max_age_ms / 1000.0)
@@ -251,27 +247,13 @@ class CommanderService(Service):
             self.log.warning("E-stop reset (%s)", msg.reason or msg.header.source)
 
     def _handle_estop(self) -> None:
-        for rec in self.estop_in.take():
-            self._apply_estop(rec.msg)
-        while True:
-            q = self.estop_query.try_recv()
-            if q is None:
-                break
-            self.stats["estop_queries"] += 1
-            self.counters.inc("msgs_in")
-            try:
-                raw = q.payload.to_bytes() if q.payload is not None else b""
-                if raw:
-                    try:
-                        self._apply_estop(decode(raw, EStop))
-                    except DecodeError as exc:
-                        self.decode_error(keys.estop(self.robot), exc)
-                        q.reply_err(f"bad EStop: {exc}".encode())
-                        continue
-                # Empty query = status; either way the reply is the state after the request.
-                q.reply(keys.estop(self.robot), self.state_message().encode())
-            finally:
-                q.drop()
+        for req in self.estop_requests.take():
+            if req.is_query:
+                self.stats["estop_queries"] += 1
+            if req.msg is not None:
+                self._apply_estop(req.msg)
+            if req.is_query:  # an empty query asks for the state; either way: the state after the request
+                req.reply(self.state_message())
 
     # ---- outputs ----------------------------------------------------------------------------
     def state_message(self, mode: str | None = None) -> RobotState:
@@ -342,7 +324,7 @@ class CommanderService(Service):
     # ---- loop -------------------------------------------------------------------------------
     def loop(self) -> None:
         cfg = self.cfg
-        tick = Ticker(self.clock, cfg.control_rate_hz)
+        tick = self.ticker(cfg.control_rate_hz)
         every = max(1, int(cfg.control_rate_hz // cfg.state_rate_hz))
         # After a stall (a loaded machine), integrate the time that passed, but at most 0.1 s: as long as a
         # real arm's last velocity motion would have kept it moving, no longer.
@@ -351,7 +333,7 @@ class CommanderService(Service):
         n = 0
         self.publish()
         try:
-            while not tick.wait(self._stop):
+            while not tick.wait():
                 now = self.clock.monotonic()
                 dt, last = min(now - last, max_dt), now
                 self.cycle(dt)
@@ -360,7 +342,6 @@ class CommanderService(Service):
                     self.publish()
                     self.flags = self.compute_flags()
         finally:
-            self.counters.inc("loop_overruns", tick.overruns)
             self.shutdown_motion()
 
     def shutdown_motion(self) -> None:
@@ -402,17 +383,12 @@ def estop_main(argv: list[str]) -> int:
     parser.add_argument("--timeout-s", type=float, default=3.0, help="how long to wait for the commander's reply")
     args, settings = parse_settings(parser, CommanderSettings, argv)
     setup_logging(settings.log_level)
-    msg = EStop(header=Header(seq=0, stamp_ns=time.time_ns(), source="estop_cli"), engage=not args.reset,
-                reason=args.reason[:200])
-    with tool_session("t2h commander estop", settings, args.timeout_s) as session:
-        replies = list(session.get(keys.estop(settings.robot), payload=msg.encode(), timeout=args.timeout_s))
-    for r in replies:
-        if r.ok is not None:
-            st = decode(r.ok.payload.to_bytes(), RobotState)
-            print(f"commander: mode={st.mode} estop={st.estop} position_m={tuple(round(p, 4) for p in st.position_m)}")
-            return 0 if st.estop == (not args.reset) else 1
-    print("t2h commander estop: no commander answered (is it running, same robot id and router?)", file=sys.stderr)
-    return 1
+    msg = EStop(header=tool_header("estop_cli"), engage=not args.reset, reason=args.reason[:200])
+    st = ask("t2h commander estop", settings, keys.estop(settings.robot), msg, RobotState, args.timeout_s, who="commander")
+    if st is None:
+        return 1
+    print(f"commander: mode={st.mode} estop={st.estop} position_m={tuple(round(p, 4) for p in st.position_m)}")
+    return 0 if st.estop == (not args.reset) else 1
 
 
 def main(argv: list[str] | None = None) -> int:

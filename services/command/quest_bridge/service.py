@@ -23,7 +23,7 @@ import collections
 import re
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import pydantic
 import zenoh
@@ -103,6 +103,7 @@ class QuestBridgeConfig(Frozen):
 
 
 class QuestBridgeSettings(ServiceSettings):
+    section: ClassVar[str] = "quest_bridge"
     quest_bridge: QuestBridgeConfig = Field(default_factory=QuestBridgeConfig)
 
 

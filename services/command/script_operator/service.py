@@ -33,20 +33,18 @@ import json
 import logging
 import tomllib
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import pydantic
 from pydantic import Field
 
 from t2h.schemas import keys
 from t2h.schemas.messages import ControllerState
+from t2h.schemas.types import Finite, Unit
 from t2h.services.runtime.cli import settings_parser, setup_logging
-from t2h.services.runtime.clock import Ticker
 from t2h.services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
 from t2h.services.runtime.service import Service
 
-Unit = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
 Stick = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
 APP = "scripted"
 
@@ -159,6 +157,7 @@ class OperatorConfig(Frozen):
 
 
 class OperatorSettings(ServiceSettings):
+    section: ClassVar[str] = "script_operator"
     script_operator: OperatorConfig = Field(default_factory=OperatorConfig)
 
 
@@ -187,7 +186,7 @@ class ScriptedOperator(Service):
     def loop(self) -> None:
         ends = self.script.ends()
         total = ends[-1]
-        ticker = Ticker(self.clock, self.cfg.rate_hz)
+        ticker = self.ticker(self.cfg.rate_hz)
         t0 = self.clock.monotonic()
         while not self.stopping():
             t = self.clock.monotonic() - t0
@@ -207,7 +206,7 @@ class ScriptedOperator(Service):
                               seg.hand, seg.duration_s)
             self.publish(self.script.segments[i])
             self.ticks += 1
-            if ticker.wait(self._stop):
+            if ticker.wait():
                 break
         if self.finished:
             self.log.info("script finished after %d ticks", self.ticks)

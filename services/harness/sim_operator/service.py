@@ -39,20 +39,19 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from pydantic import Field
 
 from t2h.schemas import keys
 from t2h.schemas.messages import ControllerState, HapticFeedback, ObjectState, RobotState
+from t2h.schemas.types import Vec3
 from t2h.services.runtime.cli import run_service
-from t2h.services.runtime.clock import Ticker
 from t2h.services.runtime.config import Frozen, ServiceSettings
 from t2h.services.runtime.service import Service
 from t2h.services.sim import objects
 from t2h.services.sim.scene import Scene, make_scene
-
-Vec3 = tuple[float, float, float]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -624,6 +623,7 @@ class SimOperatorConfig(Frozen):
 
 
 class SimOperatorSettings(ServiceSettings):
+    section: ClassVar[str] = "sim_operator"
     sim_operator: SimOperatorConfig = Field(default_factory=SimOperatorConfig)
 
 
@@ -683,13 +683,13 @@ class SimOperatorService(Service):
                                      grip_trigger=c.grip_trigger, app="sim_operator"))
 
     def loop(self) -> None:
-        tick = Ticker(self.clock, self.cfg.rate_hz)
+        tick = self.ticker(self.cfg.rate_hz)
         t0 = self.clock.monotonic()
         last = t0
         phase = None
         rearm_until = -1.0
         unanswered_since: float | None = None
-        while not tick.wait(self._stop):
+        while not tick.wait():
             now = self.clock.monotonic()
             dt, last = now - last, now
             obs = self.observe(now - t0)
@@ -713,10 +713,9 @@ class SimOperatorService(Service):
             if self.brain.finished and self.cfg.exit_when_done:
                 for _ in range(5):  # let go of everything, visibly
                     self.publish(Controls())
-                    if tick.wait(self._stop):
+                    if tick.wait():
                         break
                 break
-        self.counters.inc("loop_overruns", tick.overruns)
 
     def teardown(self) -> None:
         if self.cfg.result_path:

@@ -15,8 +15,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
-Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
+from t2h.schemas.types import Quat, Vec3
 
 
 class BackendError(RuntimeError):

@@ -27,9 +27,10 @@ from typing import Any, Literal
 
 from pydantic import Field
 
+from t2h.schemas.types import Vec3
 from t2h.services.runtime.config import Frozen
 
-from .base import Backend, BackendError, BackendState, Vec3
+from .base import Backend, BackendError, BackendState
 
 log = logging.getLogger("t2h.commander.franky")
 

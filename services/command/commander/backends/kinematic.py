@@ -17,9 +17,10 @@ import math
 
 from pydantic import Field, field_validator
 
+from t2h.schemas.types import Quat, Vec3
 from t2h.services.runtime.config import Frozen
 
-from .base import Backend, BackendState, Quat, Vec3
+from .base import Backend, BackendState
 
 
 class KinematicConfig(Frozen):
