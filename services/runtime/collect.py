@@ -8,7 +8,6 @@ no blocking), like every callback in T2H.
 """
 from __future__ import annotations
 
-import collections
 import threading
 import time
 from typing import Callable, Generic, TypeVar
@@ -23,8 +22,9 @@ class Collector(Generic[M]):
                  on_message: Callable[[M, float], None] | None = None, clock: Callable[[], float] = time.monotonic):
         self.key = key
         self.model = model
-        self.items: collections.deque[tuple[float, M]] = collections.deque(maxlen=keep)
-        self._keys: collections.deque[str] = collections.deque(maxlen=keep)  # the key of each item (wildcards)
+        self.keep = keep
+        self.items: list[tuple[float, M]] = []  # a list (tests slice it); trimmed to ``keep`` when given
+        self._keys: list[str] = []  # the key of each item (wildcard subscriptions)
         self.errors = 0
         self.received = 0
         self._on_message = on_message
@@ -43,6 +43,9 @@ class Collector(Generic[M]):
             self.items.append((t, msg))
             self._keys.append(str(sample.key_expr))
             self.received += 1
+            if self.keep is not None and len(self.items) > 2 * self.keep:  # amortised trim
+                del self.items[:-self.keep]
+                del self._keys[:-self.keep]
         if self._on_message is not None:
             self._on_message(msg, t)
 
