@@ -4,7 +4,8 @@ FROM python:3.12-slim
 RUN apt-get update && apt-get install -y --no-install-recommends libglib2.0-0 v4l-utils \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /opt/t2h
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md LICENSE ./
+COPY t2h ./t2h
 COPY schemas ./schemas
 COPY services ./services
 COPY bench ./bench
