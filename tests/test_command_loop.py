@@ -13,7 +13,7 @@ import time
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.messages import OperatorCommand
+from t2h.schemas.messages import ControllerState, OperatorCommand
 
 from .quest_client import QuestClient
 from .util import Collector, Proc, free_port, speed_of, states, wait_until
@@ -92,6 +92,7 @@ def test_app_deadman_moves_release_stops_and_killing_the_bridge_stops_within_the
     # suites, and a spurious trip (correctly) stops the arm until A is pressed again.
     lp = loop(f"commander.safety.watchdog_timeout_ms={WATCHDOG_MS}")
     watch = states(zsession)
+    sent = Collector(zsession, keys.controller_state(ROBOT, "right"), ControllerState)  # the bridge's stamps
     try:
         app = lp.connect_app()
         s0 = _arm(app, watch, linear=(0.04, 0.0, 0.0))
@@ -116,23 +117,25 @@ def test_app_deadman_moves_release_stops_and_killing_the_bridge_stops_within_the
         app.set_inputs("right", lower=True)
         wait_until(lambda: watch.last().mode == "teleop", timeout=10, what="teleop again")
         time.sleep(0.3)
-        t_kill = time.monotonic()
         lp.bridge.p.send_signal(signal.SIGKILL)
         lp.bridge.p.wait(10)
-        hit = wait_until(lambda: watch.first_since(t_kill, lambda s: s.mode == "watchdog"), timeout=10,
-                         what="watchdog after the bridge died")
-        delay = hit[0] - t_kill
-        assert delay < WATCHDOG_MS / 1000 + 1.5, delay  # loose upper bound for a loaded machine
-        st = hit[1]
+        last = sent.last()  # (if the very last one is still in flight: an earlier one, the bound still holds)
+        st = wait_until(lambda: [s for s in watch.msgs() if s.header.stamp_ns > last.header.stamp_ns
+                                 and s.mode == "watchdog"], timeout=10, what="watchdog after the bridge died")[0]
+        # On the messages' stamps (one host clock): at least the watchdog timeout after the bridge's last
+        # sample, as the commander itself counted; loose above (a loaded machine delays the cycle).
+        delay = (st.header.stamp_ns - last.header.stamp_ns) / 1e9
+        assert WATCHDOG_MS / 1000 <= delay < WATCHDOG_MS / 1000 + 1.5, delay
+        assert st.last_command_age_ms >= WATCHDOG_MS
         assert st.linear_mps == (0.0, 0.0, 0.0)
         time.sleep(0.3)
         b = watch.last()
         time.sleep(0.5)
         assert watch.last().position_m == b.position_m and watch.last().mode == "watchdog"
-        print(f"\nbridge killed: commander in watchdog mode after {delay * 1000:.0f} ms")
+        print(f"\nbridge killed: commander in watchdog mode {delay * 1000:.0f} ms after its last sample")
         assert lp.commander.alive()
     finally:
-        watch.close()
+        watch.close(), sent.close()
 
 
 def test_app_index_closes_at_vg_and_release_stops(loop, zsession):

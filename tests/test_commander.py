@@ -100,8 +100,9 @@ def test_deadman_twist_moves_and_release_stops(commander, op, watch):
     assert rest.position_m[0] > s0.position_m[0] + 0.03
 
 
-def test_watchdog_stops_arm_holds_gripper_and_rearms(commander_factory, op, watch):
+def test_watchdog_stops_arm_holds_gripper_and_rearms(commander_factory, op, watch, zsession):
     commander_factory("commander.safety.watchdog_timeout_ms=100")  # the default
+    sent = Collector(zsession, keys.controller_state(ROBOT, "right"), ControllerState)  # the operator's stamps
     for _ in range(5):  # moving and closing; a loaded machine may trip the 100 ms watchdog here: re-arm then
         op.set(index_trigger=0.0)
         arm_deadman(op, watch, linear_mps=(0.05, 0.0, 0.0), index_trigger=1.0)
@@ -110,14 +111,19 @@ def test_watchdog_stops_arm_holds_gripper_and_rearms(commander_factory, op, watc
             break
     else:
         raise AssertionError("could not get 0.5 s of teleop without a spurious watchdog trip")
-    t_last = op.pause()  # the operator stream goes silent with A and the trigger held
-    hit = wait_until(lambda: watch.first_since(t_last, lambda s: s.mode == "watchdog"), timeout=5,
-                     what="watchdog mode")
-    delay = hit[0] - t_last
-    assert 0.08 < delay < 1.0, delay  # 100 ms timeout (the upper bound is loose: a loaded machine)
-    st = hit[1]
-    assert st.linear_mps == (0.0, 0.0, 0.0)
+    op.pause()  # the operator stream goes silent with A and the trigger held
+    last = sent.last()  # (if the very last one is still in flight: an earlier one, the bound still holds)
+    sent.close()
+    st = wait_until(lambda: [s for s in watch.msgs() if s.header.stamp_ns > last.header.stamp_ns
+                             and s.mode == "watchdog"], timeout=5, what="watchdog mode")[0]
+    # Measured on the messages' own stamps (one host clock), not on when this test process saw them:
+    # the trip comes after at least 100 ms without a sample (the sample reached the commander after it
+    # was stamped), and the commander's own count of the silence says so too. The upper bound is loose
+    # (a loaded machine delays the cycle); the exact 100 ms is held on a fake clock in test_commander_logic.
+    delay = (st.header.stamp_ns - last.header.stamp_ns) / 1e9
+    assert 0.1 <= delay < 1.0, delay
     assert st.last_command_age_ms >= 100
+    assert st.linear_mps == (0.0, 0.0, 0.0)
     held = settle(watch, 0.4)
     still = settle(watch, 0.4)
     assert still.position_m == held.position_m  # the arm stays stopped
@@ -463,7 +469,7 @@ def test_another_app_taking_the_controls_must_press_the_deadman_again(commander_
         wait_until(lambda: all(abs(v) < 1e-9 for v in watch.last().linear_mps), timeout=10, what="zero twist")
         time.sleep(0.3)
         assert all(abs(v) < 1e-9 for v in watch.last().linear_mps)  # held A is not enough
-        assert svc.stats["source_changes"] == 1
+        assert svc.core.counts["source_changes"] == 1
         arm_deadman(op, watch, linear_mps=(0.03, 0.0, 0.0))  # released, then pressed again: it moves
         wait_until(lambda: abs(watch.last().linear_mps[0]) > 0.02, timeout=10, what="moving again")
     finally:
@@ -487,7 +493,7 @@ def test_old_stamped_samples_count_as_missing_when_stamp_checking_is_on(commande
         wait_until(lambda: watch.last() is not None, what="robot state")
         send(50, 1.0, False)
         send(100, 1.0, True)  # a burst of 1 s old samples, as after a WAN stall: not commands
-        assert svc.stats["old_samples_dropped"] >= 140
+        assert svc.core.counts["old_samples_dropped"] >= 140
         assert watch.last().mode in ("idle", "watchdog") and all(abs(v) < 1e-9 for v in watch.last().linear_mps)
         send(30, 0.0, False)
         send(60, 0.0, True)  # fresh samples drive as usual

@@ -356,9 +356,10 @@ def test_steady_value_is_refreshed_at_least_every_half_second(bridges, haptics):
     # kernel arrival times: the bridge's schedule, without this test process's own scheduling delays
     assert all(h.kernel_ns for h in frames)
     gaps = [(b_.kernel_ns - a_.kernel_ns) / 1e9 for a_, b_ in zip(frames, frames[1:])]
-    # The schedule: every 0.8 x 500 ms. On an idle machine every gap is ~400 ms; on a starved one the
-    # bridge process itself can be descheduled for a few hundred ms, so the hard bound asserted for
-    # each gap is the one that matters to the operator: the headset's 2 s auto-stop never fires.
+    # The schedule: every 0.8 x 500 ms (exactly so on a fake clock: test_quest_bridge_logic). On an
+    # idle machine every gap is ~400 ms; on a starved one the bridge process itself can be
+    # descheduled for a few hundred ms, so the hard bound asserted for each gap is the one that
+    # matters to the operator: the headset's 2 s auto-stop never fires.
     assert statistics.median(gaps) <= 0.5, gaps
     assert max(gaps) < 2.0, gaps
     assert len(frames) <= 2.5 / 0.35 + 2, "a refresh, not a flood"
@@ -385,9 +386,9 @@ def test_zero_when_feedback_goes_stale_and_back_when_it_returns(bridges, haptics
     # before the last value arrives; that is correct, but not the staleness measured here)
     zero = wait_until(final_zero, WAIT, what="amplitude 0 once stale")[0]
     delay = (zero.kernel_ns - t_last_wall_ns) / 1e9  # kernel arrival: free of this process's delays
-    # stale = older than feedback_max_age_ms (250 ms); zeroed within the loop's 50 ms tick after that
-    # (on an idle machine ~255 ms; under load the feedback itself can arrive late and go stale sooner,
-    # or the bridge be descheduled for a while)
+    # stale = older than feedback_max_age_ms (250 ms): the bridge wakes at that instant (on an idle
+    # machine ~252 ms; under load the last feedback can be dropped and go stale sooner, or the bridge
+    # be descheduled for a while). The exact bound is held on a fake clock in test_quest_bridge_logic.
     assert delay <= 1.0, delay
     # it stays off (refreshed as 0) while nothing comes
     t = time.monotonic()
@@ -453,54 +454,6 @@ def test_busy_port_exits_with_a_plain_error(bridges, tmp_path):
     assert rc == 2
     out = b2.proc.output()
     assert "cannot listen" in out and "Traceback" not in out
-
-
-# ------------------------------------------------------------------------------------------------
-# the transport-independent core (pure logic, no sockets): what a WebXR transport would reuse
-# ------------------------------------------------------------------------------------------------
-
-
-def test_core_axis_maps_ownership_and_haptic_targets():
-    from t2h.services.command.quest_bridge.logic import (
-        AxisMap,
-        BridgeCore,
-        HandUpdate,
-        HapticSink,
-        SampleError,
-        parse_axes,
-    )
-
-    assert AxisMap().lin((1.0, 2.0, 3.0)) == (-1.0, -3.0, 2.0)
-    assert AxisMap().ang((1.0, 2.0, 3.0)) == (2.0, -3.0, -1.0)
-    assert AxisMap(("0", "x", "-y")).lin((1.0, 2.0, 3.0)) == (0.0, 1.0, -2.0)
-    for bad in (("x", "y"), ("x", "y", "w"), ("x", "y", "--z")):
-        with pytest.raises(ValueError):
-            parse_axes(bad)
-
-    core = BridgeCore(ownership="all", haptics_to="owner")
-    for cid in (1, 2, 3):
-        core.add_client(cid, f"peer{cid}")
-    assert core.update(1, "quest2ros", [HandUpdate("right", index_trigger=2.0)])[0]["index_trigger"] == 1.0
-    core.update(2, "quest2ros", [HandUpdate("right", button_a=True)])
-    assert core.owners == (1, 2)  # client 3 never sent controls
-    with pytest.raises(SampleError):
-        core.update(1, "quest2ros", [HandUpdate("right", linear=(0.0, math.nan, 0.0))])
-    with pytest.raises(SampleError):
-        core.update(1, "quest2ros", [HandUpdate("right", orientation=(0.0, 0.0, 0.0, 0.0))])
-    # haptics only to owners: client 3 (not an owner) gets one zero, then nothing
-    for cid in (1, 2, 3):
-        core.add_sink(cid, HapticSink("q2r_right_hand_haptic_feedback", "right", "quest2ros"), 0.0, True, True)
-    sends = core.set_feedback(0.5, 1.0, "right", 1.0, alive=True)
-    assert sorted((s.client, s.amplitude) for s in sends) == [(1, 0.5), (2, 0.5)]
-    assert core.poll(1.1, fresh=True, alive=True) == []                     # not due yet
-    assert {s.client for s in core.poll(1.6, fresh=True, alive=True)} == {1, 2}  # refresh
-    assert {(s.client, s.amplitude) for s in core.poll(1.7, fresh=False, alive=True)} == {(1, 0.0), (2, 0.0)}
-    core.set_feedback(0.25, 1.0, "right", 2.0, alive=True)
-    stops = core.stop_all()
-    assert sorted((s.client, s.amplitude) for s in stops) == [(1, 0.0), (2, 0.0)]
-    assert core.stop_all() == []
-    core.remove_client(2)
-    assert core.owners == (1,)
 
 
 def test_liveliness_of_a_real_haptics_process(bridges, router, zsession, tmp_path):

@@ -11,7 +11,7 @@ import pytest
 from t2h.schemas import keys
 from t2h.schemas.messages import ControllerState
 from t2h.services.command.script_operator import service as scripted
-from t2h.services.command.script_operator.service import DEFAULT_SCRIPT, ConfigError, Segment, load_script, parse_script
+from t2h.services.command.script_operator.logic import DEFAULT_SCRIPT, load_script
 
 from .util import ROOT, T2H, Collector, Proc, wait_until
 
@@ -212,18 +212,3 @@ def test_print_script_round_trips(tmp_path, capsys):
     path.write_text(capsys.readouterr().out)
     assert load_script(path) == DEFAULT_SCRIPT
     assert load_script(None) is DEFAULT_SCRIPT
-
-
-def test_script_parsing_and_timeline():
-    s = parse_script(json.dumps(SCRIPT["segments"]), "json")  # a bare list works too
-    assert s.duration_s == pytest.approx(2.0)
-    assert s.hands == ("left", "right")
-    assert [s.index_at(t) for t in (0.0, 0.39, 0.4, 0.99, 1.0, 1.49, 1.5, 1.99, 2.0, 5.0)] == \
-        [0, 0, 1, 1, 2, 2, 3, 3, None, None]
-    t = parse_script(TOML_SCRIPT, "toml")
-    assert t.segments[0] == Segment(label="down", duration_s=0.5, button_a=True, linear_mps=(0.0, 0.0, -0.03))
-    assert t.hands == ("right",)
-    with pytest.raises(ConfigError):
-        parse_script('{"segments": [{"duration_s": 1, "linear_mps": [1, 2]}]}', "json")
-    with pytest.raises(ConfigError):
-        parse_script('{"segments": [{"duration_s": 1, "linear_mps": [NaN, 0, 0]}]}', "json")

@@ -1,6 +1,7 @@
 """The operator bridge's core, independent of how the headset talks to us.
 
-Two jobs, with no sockets, no Zenoh and no clock of its own (callers pass ``now_s``):
+Two jobs, with no sockets, no Zenoh and no clock of its own (callers pass ``now_ns``, a monotonic
+time in integer nanoseconds, so the bounds below hold exactly on a test's fake clock):
 
 1. Controller state out. A transport (the ROS-TCP server for the Quest apps, later a WebXR page)
    turns what an app sends into :class:`HandUpdate` s: partial values of one hand in the app's own
@@ -11,10 +12,11 @@ Two jobs, with no sockets, no Zenoh and no clock of its own (callers pass ``now_
 
 2. Haptics in. The core keeps the latest feedback value and decides what each haptic sink (one
    topic of one client: a per-hand sink, or a sink that carries the hand in the message) must
-   receive: the value on every new feedback, the same value again every ``refresh_period_s`` (the
-   headset stops a vibration by itself 2 s after the last command), and amplitude 0 as soon as the
-   feedback is stale or the haptics service is gone. A sink that stops being a target (other hand,
-   other client) gets one zero, then nothing.
+   receive: the value on every new feedback, the same value again ``refresh_period_ms`` after the
+   last refresh (the headset stops a vibration by itself 2 s after the last command), and amplitude
+   0 as soon as the feedback is older than ``feedback_max_age_ms`` or the haptics service's last
+   liveliness token is gone. A sink that stops being a target (other hand, other client) gets one
+   zero, then nothing.
 """
 from __future__ import annotations
 
@@ -33,6 +35,11 @@ AUTHORS_LINEAR: tuple[str, str, str] = ("-x", "-z", "y")
 AUTHORS_ANGULAR: tuple[str, str, str] = ("y", "-z", "-x")
 
 _AXIS = re.compile(r"^([+-]?)([xyz])$")
+
+
+def ms_to_ns(ms: float) -> int:
+    """Milliseconds (a config value) -> integer nanoseconds."""
+    return int(round(ms * 1e6))
 
 
 class SampleError(ValueError):
@@ -225,29 +232,35 @@ class BridgeCore:
 
     def __init__(self, *, axis_maps: dict[str, AxisMap] | None = None, default_axis_map: AxisMap | None = None,
                  ownership: Ownership = "newest", haptic_hand: Literal["left", "right", "message"] = "right",
-                 haptics_to: Literal["all", "owner"] = "all", refresh_period_s: float = 0.5):
+                 haptics_to: Literal["all", "owner"] = "all", refresh_period_ms: float = 400.0,
+                 feedback_max_age_ms: float = 250.0, require_haptics_alive: bool = True):
         if ownership not in ("newest", "first", "all"):
             raise ValueError(f"ownership {ownership!r} must be newest, first or all")
         if haptic_hand not in ("left", "right", "message"):
             raise ValueError(f"haptic hand {haptic_hand!r} must be left, right or message")
         if haptics_to not in ("all", "owner"):
             raise ValueError(f"haptics_to {haptics_to!r} must be all or owner")
-        if not refresh_period_s > 0:
-            raise ValueError("refresh period must be > 0")
+        if not (refresh_period_ms > 0 and feedback_max_age_ms > 0):
+            raise ValueError("refresh period and feedback max age must be > 0")
         self.axis_maps = dict(axis_maps or {})
         self.default_axis_map = default_axis_map or AxisMap()
         self.ownership = ownership
         self.haptic_hand = haptic_hand
         self.haptics_to = haptics_to
-        self.refresh_period_s = refresh_period_s
+        # Integer nanoseconds: the bounds hold exactly (no float rounding at 400 ms or 250 ms).
+        self.refresh_period_ns = ms_to_ns(refresh_period_ms)
+        self.feedback_max_age_ns = ms_to_ns(feedback_max_age_ms)
+        self.require_haptics_alive = require_haptics_alive
         self._clients: dict[Hashable, _Client] = {}
         self._order = 0
         self._owners: tuple[Hashable, ...] = ()
         # haptics
         self._feedback: tuple[float, float, Hand] | None = None  # (amplitude, frequency, hand) as received
+        self._feedback_ns: int | None = None  # when the newest feedback arrived
+        self._alive: set[Hashable] = set()  # the haptics service's liveliness tokens present now
         self._target_hand: Hand = "right" if haptic_hand == "message" else haptic_hand
         self._last: dict[tuple[Hashable, Hashable], tuple[float, float, Hand]] = {}
-        self._last_refresh_s: float | None = None
+        self._last_refresh_ns: int | None = None
         self.sends = 0
 
     # ---- clients and ownership --------------------------------------------------------------
@@ -320,39 +333,58 @@ class BridgeCore:
         return out
 
     # ---- haptics ----------------------------------------------------------------------------
-    def add_sink(self, client: Hashable, sink: HapticSink, now_s: float, fresh: bool, alive: bool) -> list[HapticSend]:
+    # Times are the caller's monotonic clock in integer ns; only differences matter.
+    def add_sink(self, client: Hashable, sink: HapticSink, now_ns: int) -> list[HapticSend]:
         """Register a haptic sink; it gets the current value at once."""
         c = self._clients.get(client)
         if c is None:
             return []
         c.sinks[sink.key] = sink
         self._last.pop((client, sink.key), None)
-        return self._round(now_s, fresh, alive, force=False)
+        return self._round(now_ns, force=False)
 
     def remove_sink(self, client: Hashable, key: Hashable) -> None:
         c = self._clients.get(client)
         if c is not None and c.sinks.pop(key, None) is not None:
             self._last.pop((client, key), None)
 
-    def set_feedback(self, amplitude: float, frequency: float, hand: Hand, now_s: float,
-                     alive: bool) -> list[HapticSend]:
-        """A new feedback value: sent to every target sink now."""
+    def set_feedback(self, amplitude: float, frequency: float, hand: Hand, received_ns: int,
+                     now_ns: int) -> list[HapticSend]:
+        """A new feedback value (arrived at ``received_ns``): sent to every target sink now."""
         if not (math.isfinite(amplitude) and math.isfinite(frequency)):
             raise SampleError("feedback amplitude/frequency not finite")
         self._feedback = (_clip(amplitude, 0.0, 1.0), _clip(frequency, 0.0, 1.0), hand)
+        self._feedback_ns = received_ns
         if self.haptic_hand == "message" and hand in HANDS:
             self._target_hand = hand
-        return self._round(now_s, True, alive, force=True)
+        return self._round(now_ns, force=True)
 
-    def poll(self, now_s: float, fresh: bool, alive: bool) -> list[HapticSend]:
-        """Call often: refresh when due, and zero at once when the feedback goes stale or the service goes."""
-        due = self._last_refresh_s is None or now_s - self._last_refresh_s >= self.refresh_period_s
-        return self._round(now_s, fresh, alive, force=due)
+    def set_haptics_alive(self, token: Hashable, present: bool, now_ns: int) -> list[HapticSend]:
+        """A liveliness token of the haptics service appeared or vanished; a vanished service zeroes at once."""
+        (self._alive.add if present else self._alive.discard)(token)
+        return self._round(now_ns, force=False)
 
-    def seconds_to_refresh(self, now_s: float) -> float:
-        if self._last_refresh_s is None:
-            return 0.0
-        return max(0.0, self.refresh_period_s - (now_s - self._last_refresh_s))
+    @property
+    def haptics_alive(self) -> bool:
+        return bool(self._alive) or not self.require_haptics_alive
+
+    def feedback_fresh(self, now_ns: int) -> bool:
+        """The newest feedback is at most ``feedback_max_age_ms`` old (older counts as missing)."""
+        return self._feedback_ns is not None and now_ns - self._feedback_ns <= self.feedback_max_age_ns
+
+    def poll(self, now_ns: int) -> list[HapticSend]:
+        """Call often: refresh when due, and zero at once when the feedback goes stale."""
+        due = self._last_refresh_ns is None or now_ns - self._last_refresh_ns >= self.refresh_period_ns
+        return self._round(now_ns, force=due)
+
+    def next_due_ns(self, now_ns: int) -> int:
+        """The next time :meth:`poll` has something to do: a refresh, or fresh feedback going stale."""
+        if self._last_refresh_ns is None:
+            return now_ns
+        due = self._last_refresh_ns + self.refresh_period_ns
+        if self.feedback_fresh(now_ns):
+            due = min(due, self._feedback_ns + self.feedback_max_age_ns + 1)
+        return max(now_ns, due)
 
     def stop_all(self) -> list[HapticSend]:
         """Zero for every sink that was last told to vibrate (on shutdown)."""
@@ -367,17 +399,18 @@ class BridgeCore:
         self.sends += len(out)
         return out
 
-    def effective(self, fresh: bool, alive: bool) -> tuple[float, float]:
+    def effective(self, now_ns: int) -> tuple[float, float]:
         """(amplitude, frequency) the operator should feel now; (0, 0) stops the vibration."""
-        if self._feedback is None or not fresh or not alive or self._feedback[0] <= 0.0:
+        if self._feedback is None or not self.feedback_fresh(now_ns) or not self.haptics_alive \
+                or self._feedback[0] <= 0.0:
             return 0.0, 0.0
         return self._feedback[0], self._feedback[1]
 
     def _targets(self, c: _Client) -> bool:
         return self.haptics_to == "all" or c.id in self._owners
 
-    def _round(self, now_s: float, fresh: bool, alive: bool, force: bool) -> list[HapticSend]:
-        amp, freq = self.effective(fresh, alive)
+    def _round(self, now_ns: int, force: bool) -> list[HapticSend]:
+        amp, freq = self.effective(now_ns)
         target = self._target_hand
         out = []
         for c in self._clients.values():
@@ -395,6 +428,6 @@ class BridgeCore:
                     out.append(HapticSend(c.id, sink, want[0], want[1], hand))
                     self._last[(c.id, sink.key)] = want
         if force:
-            self._last_refresh_s = now_s
+            self._last_refresh_ns = now_ns
         self.sends += len(out)
         return out

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 from t2h.schemas.types import Quat, Vec3
 
@@ -37,7 +38,21 @@ class BackendState:
 
 
 class Backend(ABC):
-    name = "base"
+    """A robot the commander drives. Subclasses are built from their own config model:
+    ``Backend(config)`` (the factory table in :mod:`.` maps each kind to its class)."""
+
+    name: ClassVar[str] = "base"
+    #: The settings model of this backend (its table ``[commander.<name>]``); set by every subclass.
+    config_model: ClassVar[type | None] = None
+    #: Drives real-time hardware: the commander refuses a clock speed other than 1.
+    real_time: ClassVar[bool] = False
+    #: Wants the simulated world's grip force on the held object (:meth:`observe_object`).
+    follows_world: ClassVar[bool] = False
+
+    def __init__(self, cfg: Any = None):
+        if cfg is None and self.config_model is not None:
+            cfg = self.config_model()
+        self.cfg = cfg
 
     def connect(self) -> None:
         """Open the hardware (may raise :class:`BackendError`)."""

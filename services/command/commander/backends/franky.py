@@ -197,9 +197,11 @@ class _GripperWorker:
 
 class FrankyBackend(Backend):
     name = "franky"
+    config_model = FrankyConfig
+    real_time = True
 
     def __init__(self, cfg: FrankyConfig | None = None):
-        self.cfg = cfg or FrankyConfig()
+        super().__init__(cfg)
         self.robot: Any = None
         self.gripper: _GripperWorker | None = None
         self._f: Any = None  # the franky module

@@ -83,9 +83,11 @@ def _approach(v: float, target: float, max_delta: float) -> float:
 
 class KinematicBackend(Backend):
     name = "kinematic"
+    config_model = KinematicConfig
+    follows_world = True
 
     def __init__(self, cfg: KinematicConfig | None = None):
-        self.cfg = cfg or KinematicConfig()
+        super().__init__(cfg)
         c = self.cfg
         self.position: list[float] = list(c.start_position_m)
         self.orientation: Quat = c.start_orientation_xyzw
