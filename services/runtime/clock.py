@@ -31,6 +31,12 @@ class Clock:
         """Simulated monotonic seconds (only differences are meaningful)."""
         return time.monotonic() * self.speed
 
+    def monotonic_ns(self, wall_monotonic: float | None = None) -> int:
+        """Simulated monotonic ns, now or at a ``time.monotonic()`` reading: the time base of the pure
+        logic modules (integer ns, so exact bounds stay exact)."""
+        wall = time.monotonic() if wall_monotonic is None else wall_monotonic
+        return int(wall * self.speed * 1e9)
+
     def age_s(self, wall_monotonic: float) -> float:
         """Simulated seconds since a ``time.monotonic()`` reading."""
         return (time.monotonic() - wall_monotonic) * self.speed

@@ -70,9 +70,8 @@ class QuestBridgeService(Service):
         return self.server.port
 
     def sim_ns(self, wall_monotonic: float | None = None) -> int:
-        """The core's time base: simulated monotonic ns (now, or at a ``time.monotonic()`` reading)."""
-        wall = time.monotonic() if wall_monotonic is None else wall_monotonic
-        return int(wall * self.clock.speed * 1e9)
+        """The core's time base (:meth:`Clock.monotonic_ns`)."""
+        return self.clock.monotonic_ns(wall_monotonic)
 
     # Runs on a Zenoh thread: record and wake, nothing else.
     def _on_alive(self, sample: zenoh.Sample) -> None:
