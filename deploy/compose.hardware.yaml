@@ -3,7 +3,7 @@
 # Put the DIGIT serial numbers and the robot's FCI address in deploy/t2h.toml (see docs/hardware.md).
 services:
   sensor:
-    command: ["sensor", "--set", "sensor.driver=digit"]
+    command: ["sensor", "--set", "sensor.default.driver=digit"]
     devices:
       - /dev/video0
       - /dev/video2

@@ -2,7 +2,7 @@
 # (the gripper starts open around ${SIM_OBJECT}, so a Quest operator feels the grasp at once).
 services:
   sensor:
-    command: ["sensor", "--set", "sensor.driver=sim"]
+    command: ["sensor", "--set", "sensor.default.driver=sim"]
   commander:
     command: ["commander", "--set", "commander.backend=kinematic"]
   world:

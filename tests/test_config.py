@@ -22,16 +22,16 @@ def test_defaults_are_the_papers_parameters():
 
 def test_precedence_file_env_set(tmp_path):
     f = tmp_path / "t2h.toml"
-    f.write_text('robot = "fr3"\n[zenoh]\nmode = "peer"\n[haptics]\nalpha = 10\nc = 3\n[sensor]\nfps = 30\n')
+    f.write_text('robot = "fr3"\n[zenoh]\nmode = "peer"\n[haptics]\nalpha = 10\nc = 3\n[sensor.default]\nfps = 30\n')
     s = load_settings(HapticsSettings, f, env={})
     assert (s.robot, s.zenoh.mode, s.haptics.alpha, s.haptics.c) == ("fr3", "peer", 10.0, 3)
-    s = load_settings(HapticsSettings, f, env={"T2H_HAPTICS__ALPHA": "20", "T2H_SENSOR__FPS": "15"})
+    s = load_settings(HapticsSettings, f, env={"T2H_HAPTICS__ALPHA": "20", "T2H_SENSOR__DEFAULT__FPS": "15"})
     assert s.haptics.alpha == 20.0
     s = load_settings(HapticsSettings, f, ["haptics.alpha=30", 'zenoh.connect=["tcp/10.0.0.2:7447"]'],
                       env={"T2H_HAPTICS__ALPHA": "20"})
     assert s.haptics.alpha == 30.0 and s.zenoh.connect == ["tcp/10.0.0.2:7447"]
     # the [sensor] table belongs to another service and is ignored here, but read by the sensor service
-    assert load_settings(SensorSettings, f, env={}).sensor.fps == 30
+    assert load_settings(SensorSettings, f, env={}).sensor.for_sensor("left").fps == 30
 
 
 @pytest.mark.parametrize("override", [
@@ -70,7 +70,8 @@ def test_parse_value():
 @pytest.mark.parametrize("cmd, must", [
     ("haptics", ["haptics.alpha = 1000.0", "paper: 1000", "haptics.n_reference = 10", "haptics.k_noise = 100",
                  "haptics.c = 2", "[ms]", "zenoh.mode"]),
-    ("sensor", ["sensor.fps = 60.0", "[Hz]", "sensor.driver", "sensor.crop_left_px"]),
+    ("sensor", ["sensor.default.fps = 60.0", "[Hz]", "sensor.default.driver", "sensor.default.crop_left_px",
+                "sensor.per_sensor.<id>"]),
 ])
 def test_help_documents_every_option(cmd, must):
     out = subprocess.run([sys.executable, "-m", "t2h", cmd, "--help"], cwd=ROOT, capture_output=True,

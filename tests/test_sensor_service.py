@@ -48,7 +48,7 @@ class running:
 
 
 def sim_settings(make_settings, *extra: str):
-    return make_settings(SensorSettings, "sensor.fps=30", "health_rate_hz=20", *extra)
+    return make_settings(SensorSettings, "sensor.default.fps=30", "health_rate_hz=20", *extra)
 
 
 def test_frames_on_both_sensors(zsession, make_settings):
@@ -73,7 +73,7 @@ def test_frames_on_both_sensors(zsession, make_settings):
 
 def test_crop_left_px(zsession, make_settings):
     col = Collector(zsession, frame_key("left"), TactileFrame)
-    with running(SensorService(sim_settings(make_settings, 'sensor.ids=["left"]', "sensor.crop_left_px=100"))):
+    with running(SensorService(sim_settings(make_settings, 'sensor.ids=["left"]', "sensor.default.crop_left_px=100"))):
         wait_until(lambda: col.count(frame_key("left")) >= 3, what="cropped frames")
     col.close()
     m = col.for_key(frame_key("left"))[-1]
@@ -206,7 +206,7 @@ def test_garbage_on_sim_contact_is_counted_not_fatal(zsession, make_settings):
 
 def test_sensor_process_publishes_and_stops_on_sigterm(router, zsession, tmp_path):
     col = Collector(zsession, keys.tactile_frames_all(ROBOT), TactileFrame)
-    proc = Proc(["sensor", "--set", f'zenoh.connect=["{router}"]', "--set", "sensor.fps=30"],
+    proc = Proc(["sensor", "--set", f'zenoh.connect=["{router}"]', "--set", "sensor.default.fps=30"],
                 env={"T2H_CONFIG": ""}, log_path=tmp_path / "sensor.log")
     try:
         wait_until(lambda: col.count(frame_key("left")) >= 3 and col.count(frame_key("right")) >= 3,
@@ -247,9 +247,8 @@ def test_record_then_replay_bit_for_bit(router, zsession, make_settings, tmp_pat
 
     # Replay them through the service: the published frames are the recorded ones, bit for bit.
     replayed = Collector(zsession, keys.tactile_frames_all(ROBOT), TactileFrame)
-    settings = make_settings(SensorSettings, "sensor.driver=replay", "sensor.replay_loop=false",
-                             f'sensor.per_sensor.left.path="{out}"', f'sensor.per_sensor.right.path="{out}"',
-                             "instance=replay")
+    settings = make_settings(SensorSettings, "sensor.default.driver=replay", "sensor.default.loop=false",
+                             f'sensor.default.path="{out}"', "instance=replay")
     svc = SensorService(settings)
     with running(svc):
         wait_until(lambda: svc.stopping(), timeout=20, what="the replay to finish (loop off)")

@@ -131,7 +131,7 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
                       "--set", f"commander.kinematic.start_position_m={list(start.position_m)}",
                       "--set", f"commander.kinematic.start_orientation_xyzw={list(start.orientation_xyzw)}",
                       "--set", f"commander.kinematic.gripper_start_width_m={start.width_m}"],
-        "sensor": ["sensor", *common, "--set", "sensor.driver=sim", "--set", "sensor.sim_contact_max_age_ms=400"],
+        "sensor": ["sensor", *common, "--set", "sensor.default.driver=sim", "--set", "sensor.default.contact_max_age_ms=400"],
         "haptics": ["haptics", *common, "--set", "haptics.frame_max_age_ms=300"],
         "autonomy": ["autonomy", *common, "--set", f"autonomy.enabled={'true' if pa else 'false'}",
                      "--set", "autonomy.frame_max_age_ms=300", "--set", "autonomy.contact_max_age_ms=400",

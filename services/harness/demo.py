@@ -155,7 +155,7 @@ def run_tactile_demo(out: Path, seed: int = 0, quick: bool = False) -> dict:
         group.start("router", ["router", "--set", f'router.listen=["{endpoint}"]'])
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         rec = Recorder(session)
-        group.start("sensor", ["sensor", "--set", f"sensor.sim_seed={seed}"])
+        group.start("sensor", ["sensor", "--set", f"sensor.default.seed={seed}"])
         group.start("haptics", ["haptics"])
         t0 = time.monotonic()
 

@@ -58,7 +58,7 @@ def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]
         ("router", ["router", "--set", f'router.listen=["{endpoint}"]']),
     ]
     if args.sim:
-        extra["sensor"] += ["--set", "sensor.driver=sim"]
+        extra["sensor"] += ["--set", "sensor.default.driver=sim"]
         extra["commander"] += ["--set", "commander.backend=kinematic"]
     extra["haptics"] += ["--set", "haptics.calibrate_on_start=true"]
     extra["quest_bridge"] += ["--set", f"quest_bridge.port={args.quest_port}",

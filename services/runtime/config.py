@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import tomllib
+import types
 import typing
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -182,6 +183,16 @@ def _type_name(annotation: Any) -> str:
     return getattr(annotation, "__name__", str(annotation))
 
 
+def _union_models(annotation: Any) -> list[type[BaseModel]]:
+    """The models of a union of models (one table, its model chosen by a discriminator), else []."""
+    if typing.get_origin(annotation) is typing.Annotated:
+        annotation = typing.get_args(annotation)[0]
+    if typing.get_origin(annotation) not in (typing.Union, types.UnionType):
+        return []
+    members = typing.get_args(annotation)
+    return list(members) if all(isinstance(m, type) and issubclass(m, BaseModel) for m in members) else []
+
+
 def describe(model: type[BaseModel], prefix: str = "") -> list[str]:
     """One line per leaf option: ``key = default  (type) description`` for ``--help``."""
     lines = []
@@ -191,10 +202,21 @@ def describe(model: type[BaseModel], prefix: str = "") -> list[str]:
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             lines.extend(describe(ann, prefix=key + "."))
             continue
+        members = _union_models(ann)
+        if members:
+            # one table whose fields depend on its discriminator (e.g. sensor.default.driver):
+            # each model's fields, after the discriminator line that selects them
+            lines.append(f"  {key}  (table; its {info.discriminator or 'kind'} picks the fields)  {info.description or ''}")
+            for m in members:
+                lines.extend(describe(m, prefix=key + "."))
+            continue
         args = typing.get_args(ann)
+        if typing.get_origin(ann) is dict and len(args) == 2 and _union_models(args[1]):
+            lines.append(f"  {key}.<id>  (table per id)  {info.description or ''}")
+            continue
         if typing.get_origin(ann) is dict and len(args) == 2 and isinstance(args[1], type) \
                 and issubclass(args[1], BaseModel):
-            # a table keyed by id (e.g. sensor.per_sensor.<id>): list the fields one entry may set
+            # a table keyed by id: list the fields one entry may set
             lines.append(f"  {key}.<id>  (table per id)  {info.description or ''}")
             lines.extend(describe(args[1], prefix=key + ".<id>."))
             continue

@@ -1,9 +1,12 @@
 """``t2h sensor``: one process serving the gripper's tactile sensors (two by default).
 
-Each sensor runs its own capture thread: read a frame from its driver (blocking, with a timeout),
-reject repeats (a frozen camera's identical frames are never published as new), optionally crop,
-then publish the raw frame (and a JPEG copy if asked). Read timeouts, frozen frames and driver
-errors are counted and shown as health flags (``left:timeout``, ``right:frozen``).
+The Zenoh wiring and the capture threads. Each sensor's driver is built from its table
+(:mod:`.config`, :data:`.drivers.BUILDERS`); each sensor runs its own capture thread: read a frame
+from its driver (blocking, with a timeout), reject repeats (a frozen camera's identical frames are
+never published as new; :mod:`.logic`), optionally crop, then publish the raw frame (and a JPEG
+copy if asked). Read timeouts, frozen frames and driver errors are counted and shown as health
+flags (``left:timeout``, ``right:frozen``). The process ends by itself when every driver has
+finished (replays played once).
 """
 from __future__ import annotations
 
@@ -17,43 +20,21 @@ from t2h.schemas.messages import SimContact, TactileFrame
 from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.service import Service
 
-from .config import RESOLUTIONS, SensorSettings
-from .drivers.base import DriverError, RawFrame, TactileDriver
+from .config import SensorSettings
+from .drivers import ContactSource, DriverContext, make_driver
+from .drivers.base import DriverError, RawFrame
+from .logic import Backoff, FrozenFrames, crop_left
 
 
-def make_driver(service: "SensorService", sensor_id: str) -> TactileDriver:
-    cfg = service.settings.sensor
-    eff = cfg.for_sensor(sensor_id)
-    width, height = RESOLUTIONS[eff["resolution"]]
-    kind = eff["driver"]
-    if kind == "sim":
-        from .drivers.sim import SimDriver
+def contact_source(service: "SensorService", sensor_id: str, max_age_s: float) -> ContactSource:
+    """The world's contact state on one gel, for the sim driver: the newest one, None when stale."""
+    inp = service.subscribe(keys.sim_contact(service.robot, sensor_id), SimContact, keys.STATE, max_age_s=max_age_s)
 
-        inp = service.subscribe(keys.sim_contact(service.robot, sensor_id), SimContact, keys.STATE,
-                                max_age_s=cfg.sim_contact_max_age_ms / 1000.0)
+    def contact() -> SimContact | None:
+        rec = inp.fresh()
+        return rec.msg if rec is not None else None
 
-        def contact() -> SimContact | None:
-            rec = inp.fresh()
-            return rec.msg if rec is not None else None
-
-        return SimDriver(sensor_id, service.clock, fps=eff["fps"], width=width, height=height, seed=eff["seed"],
-                         contact_source=contact, noise_sigma=cfg.sim_noise_sigma)
-    if kind == "digit":
-        from .drivers.digit import DigitDriver
-
-        return DigitDriver(sensor_id, service.clock, serial=eff["serial"], device=eff["device"],
-                           resolution=eff["resolution"], fps=eff["fps"])
-    if kind == "uvc":
-        from .drivers.uvc import UvcDriver
-
-        return UvcDriver(sensor_id, service.clock, device=eff["device"], fps=eff["fps"], resize=eff["resize"])
-    if kind == "replay":
-        from .drivers.replay import ReplayDriver
-
-        if not eff["path"]:
-            raise ValueError(f"sensor {sensor_id}: the replay driver needs per_sensor.{sensor_id}.path")
-        return ReplayDriver(sensor_id, service.clock, path=eff["path"], loop=cfg.replay_loop)
-    raise ValueError(f"unknown driver {kind!r}")
+    return contact
 
 
 class SensorChannel:
@@ -63,25 +44,28 @@ class SensorChannel:
         self.service = service
         self.sensor_id = sensor_id
         cfg = service.settings.sensor
-        self.crop = cfg.for_sensor(sensor_id)["crop_left_px"]
-        self.driver = make_driver(service, sensor_id)
+        table = cfg.for_sensor(sensor_id)
+        self.crop = table.crop_left_px
+        ctx = DriverContext(service.clock, lambda sid, max_age_s: contact_source(service, sid, max_age_s))
+        self.driver = make_driver(sensor_id, table, ctx)
         self.raw = service.publisher(keys.tactile_frame(service.robot, sensor_id), keys.IMAGES) if cfg.publish_raw else None
         self.jpeg = service.publisher(keys.tactile_jpeg(service.robot, sensor_id), keys.IMAGES) if cfg.publish_jpeg else None
         self.published = 0
         self.timeouts = 0
-        self.repeats = 0
         self.errors = 0
-        self.same_run = 0
-        self.frozen = False
+        self.freeze = FrozenFrames(cfg.frozen_after_frames)
         self.timed_out = False
         self.failed: str | None = None
-        self._prev: np.ndarray | None = None
+
+    @property
+    def repeats(self) -> int:
+        return self.freeze.repeats
 
     def flags(self) -> list[str]:
         out = []
         if self.timed_out:
             out.append(f"{self.sensor_id}:timeout")
-        if self.frozen:
+        if self.freeze.frozen:
             out.append(f"{self.sensor_id}:frozen")
         if self.failed:
             out.append(f"{self.sensor_id}:failed")
@@ -89,28 +73,15 @@ class SensorChannel:
         return out
 
     def _is_repeat(self, img: np.ndarray) -> bool:
-        prev = self._prev
-        same = prev is not None and prev.shape == img.shape and np.array_equal(prev, img)
-        self._prev = img
-        if same:
-            self.repeats += 1
-            self.same_run += 1
-            if self.same_run + 1 >= self.service.settings.sensor.frozen_after_frames and not self.frozen:
-                self.frozen = True
-                self.service.log.warning("sensor %s: frozen (%d identical frames)", self.sensor_id, self.same_run + 1)
-        else:
-            if self.frozen:
-                self.service.log.info("sensor %s: frames changing again", self.sensor_id)
-            self.same_run = 0
-            self.frozen = False
+        same, change = self.freeze.check(img)
+        if change == "frozen":
+            self.service.log.warning("sensor %s: frozen (%d identical frames)", self.sensor_id, self.freeze.run + 1)
+        elif change == "moving":
+            self.service.log.info("sensor %s: frames changing again", self.sensor_id)
         return same
 
     def publish(self, frame: RawFrame) -> None:
-        img = frame.image
-        if self.crop:
-            if self.crop >= img.shape[1]:
-                raise ValueError(f"crop_left_px={self.crop} leaves nothing of a {img.shape[1]}-px-wide frame")
-            img = np.ascontiguousarray(img[:, self.crop:])
+        img = crop_left(frame.image, self.crop)
         h, w = img.shape[:2]
         fmt = "bgr8" if img.ndim == 3 else "gray8"
         if self.raw is not None:
@@ -129,7 +100,7 @@ class SensorChannel:
     def run(self, stop: threading.Event) -> None:
         cfg = self.service.settings.sensor
         timeout_s = cfg.read_timeout_ms / 1000.0
-        backoff = 0.5
+        backoff = Backoff()
         opened = False
         while not stop.is_set():
             try:
@@ -137,24 +108,24 @@ class SensorChannel:
                     self.driver.open()
                     opened = True
                     self.failed = None
-                    backoff = 0.5
+                    backoff.reset()
                 frame = self.driver.read(timeout_s)
             except DriverError as exc:
                 # A camera unplugged mid-run: report it, keep retrying (it may come back).
                 self.errors += 1
                 self.failed = str(exc)
-                self.service.log.error("sensor %s: %s (retrying in %.1f s)", self.sensor_id, exc, backoff)
+                wait_s = backoff.failed()
+                self.service.log.error("sensor %s: %s (retrying in %.1f s)", self.sensor_id, exc, wait_s)
                 try:
                     self.driver.close()
                 except Exception:
                     pass
                 opened = False
-                if stop.wait(backoff):
+                if stop.wait(wait_s):
                     break
-                backoff = min(backoff * 2, 5.0)
                 continue
             if frame is None:
-                if getattr(self.driver, "finished", False):
+                if self.driver.finished:
                     self.service.log.info("sensor %s: replay finished", self.sensor_id)
                     break
                 self.timeouts += 1
@@ -188,7 +159,7 @@ class SensorService(Service):
         while not self.stop_event.wait(0.1):
             self.flags = [f for ch in self.channels for f in ch.flags()]
             if all(not t.is_alive() for t in threads):
-                break  # every replay finished
+                break  # every driver finished (replays played once)
         for t in threads:
             t.join(2.0)
 
@@ -210,5 +181,7 @@ class SensorService(Service):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_service("t2h sensor", "Tactile sensor service (DIGIT / UVC / replay / sim).", SensorSettings,
+    return run_service("t2h sensor", "Tactile sensor service (DIGIT / UVC / replay / sim). Every sensor's driver "
+                       "is one table: [sensor.default] (its driver field picks the fields) for all sensors, "
+                       "[sensor.per_sensor.<id>] laid over it for one (docs/hardware.md).", SensorSettings,
                        SensorService, "sensor", argv)

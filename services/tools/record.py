@@ -11,7 +11,7 @@ Usage::
 
     t2h record recordings/press1 --duration 10
     t2h record recordings/left60 --frames 60 --sensors left
-    t2h sensor --set sensor.driver=replay --set 'sensor.per_sensor.left.path="recordings/press1"'  # play it
+    t2h sensor --set sensor.default.driver=replay --set 'sensor.default.path="recordings/press1"'  # play it
 
 Exit status: 0 with at least one frame recorded, 1 if nothing arrived, 2 on bad settings.
 """

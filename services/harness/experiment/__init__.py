@@ -298,7 +298,7 @@ class RunnerConfig:
 #: compares like with like). The workspace floor is lowered to the table so that the nut (its
 #: centre 6.5 mm above the table) can be reached between the pads.
 COMMON_SETS = {
-    "sensor": ["sensor.driver=sim", "sensor.sim_contact_max_age_ms=400"],
+    "sensor": ["sensor.default.driver=sim", "sensor.default.contact_max_age_ms=400"],
     "haptics": ["haptics.frame_max_age_ms=300"],
     "autonomy": ["autonomy.frame_max_age_ms=300", "autonomy.contact_max_age_ms=400", "autonomy.robot_max_age_ms=300"],
     "commander": ["commander.backend=kinematic", "commander.safety.watchdog_timeout_ms=400",
@@ -400,7 +400,7 @@ class Experiment:
 
     def _start_infra(self, suffix: str = "") -> None:
         self.group.start(f"sensor{suffix}", ["sensor", *_sets(COMMON_SETS["sensor"] + [
-            f"sensor.fps={self.cfg.fps}", f"sensor.sim_seed={self.cfg.seed}"])])
+            f"sensor.default.fps={self.cfg.fps}", f"sensor.default.seed={self.cfg.seed}"])])
         self.group.start(f"haptics{suffix}", ["haptics", *_sets(COMMON_SETS["haptics"])])
         self._wait_feedback()
 

@@ -27,13 +27,17 @@ class DriverError(RuntimeError):
 
 
 class TactileDriver(abc.ABC):
-    """Open, read frames one at a time (blocking, with a timeout), close."""
+    """Open, read frames one at a time (blocking, with a timeout), close; ``finished`` when done."""
 
     kind = "base"
 
     def __init__(self, sensor_id: str):
         self.sensor_id = sensor_id
         self.status = DriverStatus()
+        #: True once the driver has nothing more to deliver (a replay that played once): ``read``
+        #: then returns None at once and the service ends this sensor's thread. A camera never
+        #: finishes: a None from it is a timeout.
+        self.finished = False
 
     @abc.abstractmethod
     def open(self) -> None:
@@ -41,7 +45,8 @@ class TactileDriver(abc.ABC):
 
     @abc.abstractmethod
     def read(self, timeout_s: float) -> RawFrame | None:
-        """The next new frame, or None if none arrived within ``timeout_s`` (simulated seconds)."""
+        """The next new frame, or None if none arrived within ``timeout_s`` (simulated seconds) or the
+        driver is :attr:`finished`."""
 
     def close(self) -> None:
         """Release the device (idempotent)."""

@@ -176,7 +176,8 @@ class DigitDriver(CaptureDriver):
         if not any(abs(fps - r) < 0.5 for r in rates):
             offered = " or ".join(str(r) for r in rates)
             raise ValueError(f"sensor {sensor_id}: a DIGIT at {resolution} ({width}x{height}) runs at {offered} fps, "
-                             f"not {fps:g}; set sensor.fps (or per_sensor.{sensor_id}.fps) to one of those")
+                             f"not {fps:g}; set sensor.default.fps (or sensor.per_sensor.{sensor_id}.fps) to "
+                             "one of those")
         super().__init__(sensor_id, clock, fps=float(fps), resize=None)
         self.serial = serial
         self.device = device
@@ -213,7 +214,7 @@ class DigitDriver(CaptureDriver):
             raise DriverError(f"{self.describe()}: no DIGIT found (no video capture device with USB id 2833:0209; "
                               "plugged in? `lsusb -d 2833:` lists DIGITs)")
         raise DriverError(f"{self.describe()}: {len(digits)} DIGITs connected, say which one with "
-                          f"per_sensor.{self.sensor_id}.serial: {_listing(digits)}")
+                          f"sensor.per_sensor.{self.sensor_id}.serial: {_listing(digits)}")
 
     # ---- CaptureDriver hooks --------------------------------------------------------------
     def _resolve(self) -> str:

@@ -20,7 +20,7 @@ from .capture import CaptureDriver, Source
 def parse_source(device: str | int | None, sensor_id: str) -> Source:
     """``"2"`` or ``2`` -> index 2; anything else is a path."""
     if device is None or device == "":
-        raise ValueError(f"sensor {sensor_id}: the uvc driver needs a device (per_sensor.{sensor_id}.device = "
+        raise ValueError(f"sensor {sensor_id}: the uvc driver needs a device (sensor.per_sensor.{sensor_id}.device = "
                          '"/dev/video2", an index, or a video file)')
     if isinstance(device, int):
         return device
