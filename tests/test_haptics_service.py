@@ -26,7 +26,7 @@ from t2h.services.sensor.config import SensorSettings
 from t2h.services.sensor.service import SensorService
 from t2h.services.tactile.gel import SimGel
 
-from .util import Collector, Proc, wait_until
+from .util import Collector, Proc, stamped_since, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 ROBOT = "panda"
@@ -116,9 +116,9 @@ def test_sensor_to_feedback_with_query_calibration(make_settings, zsession):
         st = calibrate_by_query(zsession)
         assert st.state == "calibrated" and st.progress == 1.0
         assert all(0 < s.eta < 0.2 for s in st.sensors.values())
-        wait_until(lambda: fb.last().state == "active", what="active feedback")
-        time.sleep(0.3)
-        assert max(m.amplitude for m in fb.since(time.monotonic() - 0.2)) < 0.05  # nothing touches: ~0
+        active = wait_until(lambda: (m := fb.last()).state == "active" and m, what="active feedback")
+        quiet = stamped_since(fb, active.header.stamp_ns + 100_000_000, span_ms=200, what="feedback")
+        assert max(m.amplitude for m in quiet) < 0.05  # nothing touches: ~0
 
         def push(depth):
             for s, p in pubs.items():
@@ -177,9 +177,9 @@ def test_stale_sensor_counts_zero_then_all_stale_gives_zero(haptics, sources, zs
     assert calibrate_by_query(zsession).state == "calibrated"
     for s in sources.values():
         s.press(0.0008)
-    wait_until(lambda: fb.last().amplitude > 0.5, what="pressed")
-    time.sleep(0.5)  # let the imprint settle (the press ramps over a few frames)
-    both_p = fb.last().p
+    pressed = wait_until(lambda: (m := fb.last()).amplitude > 0.5 and m, what="pressed")
+    # let the imprint settle (the press ramps over a few frames): 0.5 s of the service's feedback
+    both_p = stamped_since(fb, pressed.header.stamp_ns, span_ms=500, what="feedback")[-1].p
     sources["right"].running.clear()
     wait_until(lambda: fb.last().stale_sensors == ["right"], what="right flagged stale")
     one = fb.last()
@@ -207,9 +207,8 @@ def test_garbage_on_every_input_does_not_stop_the_service(haptics, sources, zses
     assert calibrate_by_query(zsession).state == "calibrated"
     for s in sources.values():
         s.press(0.0008)
-    wait_until(lambda: fb.last().amplitude > 0.5, what="pressed")
-    time.sleep(0.5)
-    before = fb.last().p
+    pressed = wait_until(lambda: (m := fb.last()).amplitude > 0.5 and m, what="pressed")
+    before = stamped_since(fb, pressed.header.stamp_ns, span_ms=500, what="feedback")[-1].p
     junk = [b"", b"\x00", b"\xff" * 64, b"garbage", np.random.default_rng(0).bytes(5000),
             TactileFrame(header=Header(seq=0, stamp_ns=1, source="x"), sensor_id="left", height=2, width=2,
                          data=bytes(12)).encode(),  # a valid frame of another size: rejected, not adopted
@@ -240,7 +239,8 @@ def test_garbage_on_every_input_does_not_stop_the_service(haptics, sources, zses
     after = fb.since(time.monotonic() - 0.3)
     assert after and all(m.state == "active" and not m.stale_sensors for m in after)
     assert after[-1].p == pytest.approx(before, rel=0.2)
-    assert haptics.cal_state == "calibrated" and all(t.detector is not None for t in haptics.tracks)
+    assert haptics.logic.calibrator.state == "calibrated"
+    assert all(t.detector is not None for t in haptics.logic.tracks.values())
     for s in sources.values():
         s.press(0.0)
     wait_until(lambda: fb.last().amplitude < 0.05, what="released")

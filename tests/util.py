@@ -174,3 +174,36 @@ def speed_of(samples: list[RobotState], attr: str, index: int | None = None) -> 
         va, vb = va[index], vb[index]
     dt = (b.header.stamp_ns - a.header.stamp_ns) / 1e9
     return (vb - va) / dt
+
+
+# ---- the tactile path (sensor, haptics, autonomy tests) ------------------------------------------
+
+
+def stamped_since(col: Collector, stamp_ns: int, span_ms: float = 0.0, timeout: float = 10.0,
+                  what: str = "messages") -> list:
+    """Wait until ``col`` holds a message stamped at least ``span_ms`` after ``stamp_ns`` (its
+    publisher's clock has passed that time: the service has done its work up to then), and return
+    every message stamped at or after ``stamp_ns``. A window measured on message stamps, not on a
+    sleep of the test's own (which a loaded machine may spend without the service running)."""
+    end_ns = stamp_ns + round(span_ms * 1e6)
+    wait_until(lambda: any(m.header.stamp_ns >= end_ns for m in col.msgs()), timeout=timeout,
+               what=f"{what} stamped {span_ms:g} ms on")
+    return [m for m in col.msgs() if m.header.stamp_ns >= stamp_ns]
+
+
+class FakeClock:
+    """A monotonic time in integer ns that only the test moves (the pure logic's ``now_ns``)."""
+
+    def __init__(self, start_ns: int = 1_000_000_000_000):
+        self.t_ns = start_ns
+
+    def __call__(self) -> int:
+        return self.t_ns
+
+    def advance_ms(self, ms: float) -> int:
+        self.t_ns += round(ms * 1e6)
+        return self.t_ns
+
+    def advance_ns(self, ns: int) -> int:
+        self.t_ns += ns
+        return self.t_ns

@@ -10,7 +10,7 @@ keep it as the integer *sum* ``Rsum`` of the N frames, so that
 
 is computed exactly with uint16 arithmetic (N <= 85 keeps 3*255*N below 2**16), and
 ``Dbar >= eta`` becomes an integer comparison ``S >= thr`` with ``thr`` derived from eta once.
-:mod:`services.haptics.reference` is the straightforward float implementation the tests compare
+:mod:`t2h.services.tactile.reference` is the straightforward float implementation the tests compare
 against (same p, bit for bit).
 
 ``compat="authors-code"`` reproduces the authors' public code's difference measure: darker-than-

@@ -1,0 +1,303 @@
+"""The haptics service's rules as pure logic: calibration and Algorithm 2 (the T2H mapping).
+
+No Zenoh and no clock of its own: every decision that depends on time takes ``now_ns``, a
+monotonic time in simulated ns (the service passes its clock's reading; tests a fake clock), so
+the exact bounds (a sensor stale after ``frame_max_age_ms``, the calibration timeout, the slip
+pattern's timing) are decided, and tested, without a bus.
+
+- :class:`Calibrator`: on request, per sensor, the reference image R from N frames and the noise
+  threshold eta from K more (Algorithm 1's calibration, :class:`~t2h.services.tactile.detector.Calibration`);
+  progress, a timeout when a sensor sends nothing, ``calibrate_on_start``; a failed calibration
+  keeps the previous one.
+- :class:`HapticsLogic`: the per-sensor tracks (frames of a shape other than the calibrated one are
+  rejected and counted), p^s from Algorithm 1, and the feedback f (Algorithm 2) with its safe
+  meanings: calibrating or never calibrated -> f = 0; a sensor without a frame for longer than
+  ``frame_max_age_ms`` counts as p = 0 and is listed as stale; every sensor stale -> f = 0, state
+  ``stale``; optionally, an autonomy slip event played as a distinct pulse pattern.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from t2h.schemas.messages import SensorCalibration
+from t2h.services.tactile.detector import Calibration, VariationDetector, authors_amplitude, feedback_amplitude
+
+from .config import HapticsConfig
+
+log = logging.getLogger("t2h.haptics")  # the service's logger: the logic's messages read as the service's
+
+NS_PER_MS = 1_000_000
+#: a sensor is flagged ``wrong_shape`` for this long after its last rejected frame [ns]
+WRONG_SHAPE_FLAG_NS = 5_000_000_000
+
+
+def ms_to_ns(ms: float) -> int:
+    return round(ms * NS_PER_MS)
+
+
+@dataclass
+class SensorTrack:
+    """One sensor as the haptics logic sees it. Times (``*_ns``) are monotonic simulated ns."""
+
+    sensor_id: str
+    detector: VariationDetector | None = None
+    calibration: Calibration | None = None
+    eta: float | None = None
+    p: float = 0.0
+    stamp_ns: int | None = None  # acquisition stamp (epoch ns) of the frame p comes from
+    last_frame_ns: int | None = None  # arrival of the newest accepted frame
+    last_cal_frame_ns: int | None = None  # arrival of the newest frame of the running calibration
+    shape: tuple | None = None  # the frames' shape this sensor is calibrated on (None: adopt the next)
+    frames: int = 0
+    shape_rejects: int = 0
+    last_reject_ns: int | None = None
+
+
+CalibrationState = Literal["uncalibrated", "calibrating", "calibrated", "failed"]
+
+
+@dataclass(frozen=True)
+class CalibrationEvent:
+    """What a calibration call changed, for the service to publish.
+
+    ``kind``: ``started``, ``progress`` (frames were collected), ``rejected`` (a request naming
+    unknown sensors), ``failed`` (timeout) or ``done``. ``state``: the state to publish (a
+    rejected or failed calibration is published as ``failed`` even when an older calibration is
+    kept). ``finished``: the calibration has ended; queries waiting for it get ``state``.
+    """
+
+    kind: Literal["started", "progress", "rejected", "failed", "done"]
+    state: CalibrationState
+    finished: bool
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """The calibration status, as published (less the header)."""
+
+    state: CalibrationState
+    progress: float
+    calibration_id: int
+    sensors: dict[str, SensorCalibration]
+    message: str
+
+
+class Calibrator:
+    """The calibration state machine over a set of tracks.
+
+    ``state``: ``uncalibrated`` (no calibration yet) -> ``calibrating`` -> ``calibrated`` (every
+    sensor has R and eta) | ``uncalibrated`` (only some have) | ``failed`` (a sensor sent no frame
+    for ``calibration_timeout_s`` and not every sensor had an older calibration to keep).
+    """
+
+    def __init__(self, cfg: HapticsConfig, tracks: list[SensorTrack]):
+        self.cfg = cfg
+        self.tracks = tracks
+        self.state: CalibrationState = "uncalibrated"
+        self.calibration_id = 0
+        self.message = "press B (or run `t2h calibrate`) with nothing touching the sensors"
+        self.wanted_on_start = cfg.calibrate_on_start
+        self.timeout_ns = round(cfg.calibration_timeout_s * 1e9)
+
+    def start(self, sensors: list[str], reason: str, now_ns: int) -> CalibrationEvent:
+        """Calibrate ``sensors`` (empty: all) from the next frames on."""
+        ids = [t.sensor_id for t in self.tracks]
+        unknown = [s for s in sensors if s not in ids]
+        if unknown:
+            self.message = f"unknown sensors {unknown}; serving {ids}"
+            log.warning("calibration request ignored: %s", self.message)
+            return CalibrationEvent("rejected", "failed", finished=True)
+        targets = sensors or ids
+        self.calibration_id += 1
+        for t in self.tracks:
+            if t.sensor_id in targets:
+                t.calibration = Calibration(self.cfg.n_reference, self.cfg.k_noise, self.cfg.c, self.cfg.compat)
+                t.last_cal_frame_ns = now_ns
+                t.shape = None  # a recalibration adopts the size of the frames that arrive now
+        self.state = "calibrating"
+        self.message = f"calibration {self.calibration_id} ({reason}): keep the sensors untouched"
+        log.info("calibration %d started for %s (%s)", self.calibration_id, targets, reason)
+        return CalibrationEvent("started", "calibrating", finished=False)
+
+    def start_if_wanted(self, now_ns: int) -> CalibrationEvent | None:
+        """``calibrate_on_start``: start once every sensor has sent a frame (once)."""
+        if self.wanted_on_start and all(t.last_frame_ns is not None for t in self.tracks):
+            self.wanted_on_start = False
+            return self.start([], "calibrate_on_start", now_ns)
+        return None
+
+    def step(self, now_ns: int) -> CalibrationEvent | None:
+        """Finish the running calibration when every sensor has its frames, or fail it when one has
+        sent nothing for longer than the timeout; None when no calibration runs."""
+        if self.state != "calibrating":
+            return None
+        active = [t for t in self.tracks if t.calibration is not None]
+        if not active:
+            return None
+        for t in active:
+            if now_ns - t.last_cal_frame_ns > self.timeout_ns:
+                # Nothing is lost: sensors keep their previous calibration, if they had one.
+                for u in active:
+                    u.calibration = None
+                self.state = "calibrated" if all(u.detector is not None for u in self.tracks) else "failed"
+                self.message = (f"calibration {self.calibration_id} failed: no frames from {t.sensor_id} for "
+                                f"{self.cfg.calibration_timeout_s:.1f} s")
+                log.error(self.message)
+                return CalibrationEvent("failed", "failed", finished=True)
+        if not all(t.calibration.done for t in active):
+            return CalibrationEvent("progress", "calibrating", finished=False)
+        for t in active:
+            t.detector = t.calibration.detector
+            t.eta = t.detector.eta
+            t.calibration = None
+        self.state = "calibrated" if all(t.detector is not None for t in self.tracks) else "uncalibrated"
+        self.message = "calibrated: " + ", ".join(f"{t.sensor_id} eta={t.eta:.4f}" for t in self.tracks
+                                                  if t.eta is not None)
+        log.info("calibration %d done: %s", self.calibration_id, self.message)
+        return CalibrationEvent("done", self.state, finished=True)
+
+    def report(self, state: CalibrationState | None = None) -> CalibrationReport:
+        """The status to publish; ``state`` replaces the current one (a rejected or failed request)."""
+        sensors = {}
+        progresses = []
+        for t in self.tracks:
+            if t.calibration is not None:
+                sensors[t.sensor_id] = SensorCalibration(state="calibrating", eta=t.eta, frames=t.calibration.frames)
+                progresses.append(t.calibration.progress)
+            elif t.detector is not None:
+                sensors[t.sensor_id] = SensorCalibration(state="calibrated", eta=t.eta)
+            else:
+                sensors[t.sensor_id] = SensorCalibration(state="uncalibrated")
+        st = state or self.state
+        progress = min(progresses) if progresses else (1.0 if st == "calibrated" else 0.0)
+        return CalibrationReport(state=st, progress=min(1.0, progress), calibration_id=self.calibration_id,
+                                 sensors=sensors, message=self.message[:500])
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """One haptic feedback value, as published (less the header and the hand)."""
+
+    amplitude: float
+    frequency: float
+    p: float
+    state: Literal["uncalibrated", "calibrating", "active", "stale"]
+    pattern: Literal["continuous", "slip"]
+    frame_stamps_ns: dict[str, int] = field(default_factory=dict)
+    stale_sensors: list[str] = field(default_factory=list)
+
+
+#: What became of a frame: ``rejected`` (wrong shape), ``calibration`` (taken by the running
+#: calibration), ``uncalibrated`` (p = 0: nothing to compare with), ``contact`` (p^s computed).
+FrameUse = Literal["rejected", "calibration", "uncalibrated", "contact"]
+
+
+class HapticsLogic:
+    """Every sensor's track, the calibrator and the feedback of one haptics service."""
+
+    def __init__(self, cfg: HapticsConfig):
+        self.cfg = cfg
+        self.tracks: dict[str, SensorTrack] = {s: SensorTrack(s) for s in cfg.sensors}
+        self.calibrator = Calibrator(cfg, list(self.tracks.values()))
+        self.max_age_ns = ms_to_ns(cfg.frame_max_age_ms)
+        self._slip_ns: int | None = None
+
+    # ---- inputs -------------------------------------------------------------------------------
+    def on_frame(self, sensor_id: str, image: np.ndarray, stamp_ns: int, now_ns: int) -> FrameUse:
+        """One decoded frame of a sensor: ``stamp_ns`` its acquisition stamp (epoch ns), ``now_ns``
+        when it arrived (monotonic ns)."""
+        t = self.tracks[sensor_id]
+        if t.shape is not None and image.shape != t.shape:
+            # Not the frames this sensor was calibrated on (a second sensor process at another
+            # resolution, a stray publisher): rejected and counted; the calibration stays, and if
+            # only such frames arrive the sensor goes stale (p = 0, flagged). A deliberate change
+            # of resolution needs a recalibration, which adopts the new size.
+            t.shape_rejects += 1
+            t.last_reject_ns = now_ns
+            if t.shape_rejects in (1, 10, 100) or t.shape_rejects % 1000 == 0:
+                log.error("sensor %s: frame of shape %s rejected (calibrated on %s; %d so far); "
+                          "recalibrate if the resolution changed on purpose",
+                          t.sensor_id, image.shape, t.shape, t.shape_rejects)
+            return "rejected"
+        gap = t.last_frame_ns is not None and now_ns - t.last_frame_ns > self.max_age_ns
+        t.last_frame_ns = now_ns
+        t.frames += 1
+        t.shape = image.shape
+        t.stamp_ns = stamp_ns
+        if t.calibration is not None:
+            t.calibration.add(image)
+            t.last_cal_frame_ns = now_ns
+            t.p = 0.0
+            return "calibration"
+        if t.detector is None:
+            t.p = 0.0
+            return "uncalibrated"
+        if gap:
+            t.detector.reset_history()  # frames before a gap are not "consecutive"
+        t.p = t.detector.step(image)
+        return "contact"
+
+    def on_slip(self, now_ns: int) -> None:
+        """An autonomy slip event arrived (played as the slip pattern if ``slip_pattern`` is on)."""
+        if self.cfg.slip_pattern:
+            self._slip_ns = now_ns
+
+    # ---- outputs ------------------------------------------------------------------------------
+    def fresh(self, t: SensorTrack, now_ns: int) -> bool:
+        """A frame arrived no longer than ``frame_max_age_ms`` ago (exactly that age is still fresh)."""
+        return t.last_frame_ns is not None and now_ns - t.last_frame_ns <= self.max_age_ns
+
+    def feedback(self, now_ns: int) -> Feedback:
+        """Algorithm 2 at ``now_ns``: p = mean of p^s (stale sensors count 0), f = log-mapped p."""
+        stale, used, ps = [], {}, []
+        tracks = list(self.tracks.values())
+        for t in tracks:
+            if not self.fresh(t, now_ns):
+                stale.append(t.sensor_id)
+                ps.append(0.0)
+            else:
+                ps.append(t.p)
+                if t.stamp_ns is not None:
+                    used[t.sensor_id] = t.stamp_ns
+        p = sum(ps) / len(ps)
+        if self.calibrator.state == "calibrating":
+            state, f = "calibrating", 0.0
+        elif len(stale) == len(tracks):
+            state, f = "stale", 0.0
+        elif all(t.detector is None for t in tracks):
+            state, f = "uncalibrated", 0.0
+        else:
+            # Uncalibrated sensors contribute p = 0 (their p is held at 0 in on_frame).
+            state = "active"
+            f = authors_amplitude(ps) if self.cfg.compat == "authors-code" else feedback_amplitude(p, self.cfg.alpha)
+        if state != "active":
+            p = 0.0
+        pattern = "continuous"
+        if state == "active" and self._slip_ns is not None:
+            age_ns = now_ns - self._slip_ns
+            if age_ns < ms_to_ns(self.cfg.slip_pattern_ms):
+                # A distinct pattern: full-amplitude pulses, on/off every slip_pulse_ms.
+                pattern = "slip"
+                f = 1.0 if (age_ns // ms_to_ns(self.cfg.slip_pulse_ms)) % 2 == 0 else 0.0
+            else:
+                self._slip_ns = None
+        return Feedback(amplitude=min(1.0, max(0.0, f)), frequency=self.cfg.frequency if f > 0 else 0.0,
+                        p=min(1.0, p), state=state, pattern=pattern, frame_stamps_ns=used, stale_sensors=stale)
+
+    def flags(self, now_ns: int) -> list[str]:
+        """Health flags: ``calibration:<state>``, ``<id>:no_frames``, ``<id>:stale``, ``<id>:wrong_shape``."""
+        flags = []
+        if self.calibrator.state in ("uncalibrated", "failed"):
+            flags.append(f"calibration:{self.calibrator.state}")
+        for t in self.tracks.values():
+            if t.last_frame_ns is None:
+                flags.append(f"{t.sensor_id}:no_frames")
+            elif now_ns - t.last_frame_ns > self.max_age_ns:
+                flags.append(f"{t.sensor_id}:stale")
+            if t.last_reject_ns is not None and now_ns - t.last_reject_ns < WRONG_SHAPE_FLAG_NS:
+                flags.append(f"{t.sensor_id}:wrong_shape")
+        return flags
