@@ -1,12 +1,15 @@
-"""Algorithm 3 on synthetic tactile sequences (pure logic, no Zenoh)."""
+"""Algorithm 3 on synthetic tactile sequences, and its stale rules on a fake clock (pure logic, no Zenoh)."""
 from __future__ import annotations
 
 import pytest
 
 from t2h.schemas.messages import Header, SimContact
-from t2h.services.autonomy.logic import AutonomyParams, SlipPrevention
+from t2h.services.autonomy.config import AutonomyConfig
+from t2h.services.autonomy.logic import AutonomyParams, InputWatch, SlipPrevention
 from t2h.services.tactile.detector import Calibration
 from t2h.services.tactile.gel import SimGel
+
+from .util import FakeClock
 
 SENSORS = ["left", "right"]
 H0 = Header(seq=0, stamp_ns=0, source="t")
@@ -193,3 +196,126 @@ def test_zeta_reaching_one_ends_monitoring_and_says_so(fingers):
     assert pa.state == "idle"  # not re-armed until the next grasp
     feed(pa, fingers, 1, touch={"left": 0.5, "right": 0.5}, grasp_id=2)
     assert pa.state == "referencing" and pa.slip_count == 0
+
+
+# ---- the stale rules and the tightening timeout, on a fake clock ---------------------------------
+
+MS = 1_000_000
+
+
+def watch_with_defaults() -> InputWatch:
+    cfg = AutonomyConfig()  # the defaults: frames 100 ms, contact 150 ms, robot state 100 ms
+    return InputWatch(list(cfg.sensors), cfg.frame_max_age_ms, cfg.contact_max_age_ms, cfg.robot_max_age_ms)
+
+
+def see_all(watch: InputWatch, t_ns: int) -> None:
+    for name in watch.max_age_ns:
+        watch.seen(name, t_ns)
+
+
+def test_default_max_ages():
+    assert watch_with_defaults().max_age_ns == {
+        "left frames": 100 * MS, "right frames": 100 * MS, "left contact": 150 * MS, "right contact": 150 * MS,
+        "robot state": 100 * MS}
+
+
+@pytest.mark.parametrize("silent, age_ns, stale", [
+    ("right frames", 100 * MS, False),  # exactly the max age: still fresh
+    ("right frames", 100 * MS + 1, True),  # 1 ns later: stale
+    ("left contact", 100 * MS + 1, False),  # contact may be 150 ms old
+    ("left contact", 150 * MS, False),
+    ("left contact", 150 * MS + 1, True),
+    ("robot state", 100 * MS, False),
+    ("robot state", 100 * MS + 1, True),
+])
+def test_each_input_goes_stale_after_exactly_its_max_age(silent, age_ns, stale):
+    clock = FakeClock()
+    watch = watch_with_defaults()
+    see_all(watch, clock())
+    clock.advance_ns(age_ns)
+    for name in watch.max_age_ns:
+        if name != silent:
+            watch.seen(name, clock())
+    assert watch.stale(clock()) == ([silent] if stale else [])
+    assert watch.fresh(silent, clock()) is not stale
+
+
+def test_never_seen_is_stale_and_the_message_lists_inputs_in_order():
+    clock = FakeClock()
+    watch = watch_with_defaults()
+    assert watch.stale(clock()) == ["left frames", "right frames", "left contact", "right contact", "robot state"]
+    watch.seen("robot state", clock())
+    watch.seen("robot state", clock() - 5 * MS)  # an older arrival does not make it older
+    clock.advance_ms(100)
+    assert "robot state" not in watch.stale(clock())
+    with pytest.raises(KeyError):
+        watch.seen("middle frames", clock())
+
+
+def step(pa: SlipPrevention, f: Fingers, watch: InputWatch, clock: FakeClock, silent=(), width=0.02, speed=0.0):
+    """One service step at the fake clock's time: inputs arrive (but the silent ones), staleness is
+    decided by the watch, then the frames go to the logic (never while anything is stale)."""
+    now = clock.advance_ns(16_666_666)  # 60 Hz, rounded down: 6 steps stay within 100 ms
+    for name in watch.max_age_ns:
+        if not any(name.startswith(s) for s in silent):
+            watch.seen(name, now)
+    stale = watch.stale(now)
+    pa.on_inputs(fresh=not stale, allowed=True, grasp_id=1, why_stale=", ".join(stale), now_ns=now)
+    for s in SENSORS:
+        if f"{s} contact" not in silent and s not in silent:
+            pa.on_contact(s, 0.2 if f.contact[s] is not None else 0.0, f.eta[s])
+    pa.on_gripper(width, speed)
+    pa.check_tightening(now)
+    slips = []
+    for s in SENSORS:
+        if not stale and s not in silent:
+            slip = pa.on_frame(s, f.frame(s), now, width)
+            if slip:
+                slips.append(slip)
+    return slips
+
+
+@pytest.mark.parametrize("silent", ["right", "robot"])
+def test_stale_input_on_the_fake_clock_deactivates_and_never_tightens(fingers, silent):
+    clock, watch = FakeClock(), watch_with_defaults()
+    pa = SlipPrevention(SENSORS)
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    for _ in range(12):
+        step(pa, fingers, watch, clock)
+    assert pa.state == "monitoring"
+    # the input goes silent: 6 steps = 100 ms, still fresh; the 7th (116.7 ms) is stale
+    for _ in range(6):
+        step(pa, fingers, watch, clock, silent=(silent,))
+    assert pa.state == "monitoring"
+    fingers.press("left", 0.0008, shift_x=0.001)  # a slip that must not be acted on
+    slips = step(pa, fingers, watch, clock, silent=(silent,))
+    assert pa.state == "stale" and slips == []
+    assert ("right frames" if silent == "right" else "robot state") in pa.message
+    for _ in range(30):
+        assert step(pa, fingers, watch, clock, silent=(silent,)) == []
+    assert pa.state == "stale"
+    step(pa, fingers, watch, clock)  # data again: starts over with new references
+    assert pa.state in ("idle", "referencing") and pa.slip_count == 0
+
+
+@pytest.mark.parametrize("waited_ms, re_referenced", [(1000, False), (1000.000001, True)])
+def test_tightening_timeout_is_exact(fingers, waited_ms, re_referenced):
+    clock = FakeClock()
+    pa = SlipPrevention(SENSORS, AutonomyParams(tighten_timeout_ms=1000))
+    fingers.press("left", 0.0008), fingers.press("right", 0.0008)
+    pa.on_inputs(fresh=True, allowed=True, grasp_id=1, now_ns=clock())
+    for s in SENSORS:
+        pa.on_contact(s, 0.2, fingers.eta[s])
+    for _ in range(12):
+        for s in SENSORS:
+            pa.on_frame(s, fingers.frame(s), 0, 0.02)
+    assert pa.state == "monitoring"
+    fingers.press("left", 0.0008, shift_x=0.001)
+    slips = [pa.on_frame("left", fingers.frame("left"), 0, 0.02) for _ in range(2)]  # c = 2 frames
+    assert slips[-1] is not None and pa.state == "tightening"
+    clock.advance_ms(waited_ms)
+    pa.on_gripper(0.02, 0.0)  # the gripper has not moved (blocked)
+    pa.check_tightening(clock())
+    assert pa.state == ("referencing" if re_referenced else "tightening")
+    if re_referenced:
+        assert "not observed in time" in pa.message

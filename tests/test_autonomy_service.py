@@ -21,11 +21,12 @@ from t2h.schemas.messages import (
     SlipEvent,
     TactileFrame,
 )
-from t2h.services.autonomy.service import AutonomyService, AutonomySettings
+from t2h.services.autonomy.config import AutonomySettings
+from t2h.services.autonomy.service import AutonomyService
 from t2h.services.tactile.detector import Calibration
 from t2h.services.tactile.gel import SimGel
 
-from .util import Collector, Proc, wait_until
+from .util import Collector, Proc, stamped_since, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
@@ -169,7 +170,7 @@ def test_slip_events_and_tightening(make_settings, zsession, rig, collectors):
         wait_until(lambda: state.last().state == "monitoring", timeout=10, what="monitoring")
         assert state.last().grasp_id == 3 and state.last().slip_count == 0
         assert state.last().zeta == pytest.approx(0.01)
-        time.sleep(0.3)
+        stamped_since(state, state.last().header.stamp_ns, span_ms=300, what="autonomy state")
         assert not slips.items and not tightens.items, "a steady grasp is no slip"
         rig.press(0.0006, shift_y_m=0.001)  # the object slides 1 mm on the gels
         wait_until(lambda: tightens.items and slips.items, timeout=10, what="slip event and tightening")
@@ -177,7 +178,7 @@ def test_slip_events_and_tightening(make_settings, zsession, rig, collectors):
         assert ev.slip_count == 1 and ev.zeta == pytest.approx(0.01) and ev.p_bar > ev.zeta
         assert ev.sensor_id in SENSORS and ev.grasp_id == 3
         assert tg.delta_m == pytest.approx(0.001) and tg.grasp_id == 3 and tg.slip_count == 1
-        time.sleep(0.3)
+        stamped_since(state, tg.header.stamp_ns, span_ms=300, what="autonomy state")
         assert len(tightens.items) == 1, "one tightening per slip, then it waits for the gripper"
         # The gripper closes 1 mm and stops: new references, doubled threshold.
         rig.width -= 0.001
@@ -188,7 +189,7 @@ def test_slip_events_and_tightening(make_settings, zsession, rig, collectors):
         rig.allowed = False
         wait_until(lambda: state.last().state == "idle" and state.last().slip_count == 0, timeout=5, what="idle")
         rig.press(0.0006, shift_y_m=0.003)
-        time.sleep(0.3)
+        stamped_since(state, time.time_ns(), span_ms=300, what="autonomy state")
         assert len(tightens.items) == 1 and len(slips.items) == 1
         assert svc.health_message().counters["slips_total"] == 1
     finally:
@@ -210,7 +211,7 @@ def test_stale_input_deactivates_and_never_tightens(make_settings, zsession, rig
         assert ("right frames" if what == "right" else "robot state") in state.last().message
         assert any(f.startswith("stale:") for f in svc.health_message().flags)
         rig.press(0.0006, shift_y_m=0.002)  # a slip on the sensor(s) still sending: must not be acted on
-        time.sleep(0.5)
+        stamped_since(state, time.time_ns(), span_ms=500, what="autonomy state")
         assert not tightens.items and not slips.items
         assert state.last().state == "stale"
         rig.paused.clear()

@@ -1,18 +1,25 @@
-"""Algorithm 3 (partial autonomy for slip prevention) as pure logic: no Zenoh, no clock.
+"""Algorithm 3 (partial autonomy for slip prevention) as pure logic: no Zenoh, no clock of its own.
 
 The service feeds it what it knows (per-sensor touch p against the background and eta from the
 haptics service, tactile frames, whether the robot allows autonomy, whether any input is stale)
-and publishes what it returns. One detector implementation: :class:`VariationDetector` from the
-haptics service, used here with the *slippage* reference image R̄ instead of the background.
+and publishes what it returns. Times are passed in: monotonic simulated ns (``now_ns``), so the
+stale rules and the tightening timeout are decided, and tested, on a fake clock. One detector
+implementation: :class:`VariationDetector` from the tactile library, used here with the
+*slippage* reference image R̄ instead of the background.
 
-States:
+:class:`InputWatch` says which inputs are stale: tactile frames, haptics contact and robot state
+each have a max age (default 100 / 150 / 100 ms); an input is stale when its newest sample
+arrived longer ago than that (exactly the max age is still fresh) or never arrived.
+
+States of :class:`SlipPrevention`:
 - ``disabled``: switched off (config, controller button, query);
 - ``idle``: waiting for touch on both sensors (p1 > eps_t and p2 > eps_t) with autonomy allowed;
 - ``referencing``: collecting N frames per sensor for the slippage references R̄^s;
 - ``monitoring``: p̄^s against R̄^s each frame; p̄^s > zeta on either sensor is a slip: request a
   tightening of delta_s, #slip += 1, zeta = 2^#slip eps_t, then new references;
 - ``tightening``: waiting for the gripper to finish the requested tightening before the new
-  references (a reference taken while the fingers move would capture the motion);
+  references (a reference taken while the fingers move would capture the motion), at most
+  ``tighten_timeout_ms``;
 - ``stale``: an input went stale: deactivated, never acts; back to ``idle`` when data returns.
 
 Opening the gripper (the operator's side trigger; the commander then reports autonomy not
@@ -26,6 +33,12 @@ import numpy as np
 
 from t2h.services.tactile.detector import ReferenceAccumulator, VariationDetector
 
+NS_PER_MS = 1_000_000
+
+
+def ms_to_ns(ms: float) -> int:
+    return round(ms * NS_PER_MS)
+
 
 @dataclass(frozen=True)
 class AutonomyParams:
@@ -34,6 +47,40 @@ class AutonomyParams:
     c: int = 2
     delta_s_m: float = 0.001
     max_slips: int = 10
+    tighten_timeout_ms: float = 1000.0
+
+
+class InputWatch:
+    """The arrival time of each input's newest sample, and which are stale at a given time.
+
+    Inputs, in the order a stale message names them: ``<sensor> frames`` and ``<sensor> contact``
+    for every sensor, then ``robot state``. Times are monotonic simulated ns.
+    """
+
+    def __init__(self, sensors: list[str], frame_max_age_ms: float = 100.0, contact_max_age_ms: float = 150.0,
+                 robot_max_age_ms: float = 100.0):
+        self.max_age_ns: dict[str, int] = {}
+        for s in sensors:
+            self.max_age_ns[f"{s} frames"] = ms_to_ns(frame_max_age_ms)
+        for s in sensors:
+            self.max_age_ns[f"{s} contact"] = ms_to_ns(contact_max_age_ms)
+        self.max_age_ns["robot state"] = ms_to_ns(robot_max_age_ms)
+        self.last_ns: dict[str, int | None] = {name: None for name in self.max_age_ns}
+
+    def seen(self, name: str, t_ns: int) -> None:
+        """A valid sample of input ``name`` arrived at ``t_ns``."""
+        if name not in self.last_ns:
+            raise KeyError(f"unknown input {name!r} (known: {', '.join(self.last_ns)})")
+        last = self.last_ns[name]
+        self.last_ns[name] = t_ns if last is None else max(last, t_ns)
+
+    def fresh(self, name: str, now_ns: int) -> bool:
+        last = self.last_ns[name]
+        return last is not None and now_ns - last <= self.max_age_ns[name]
+
+    def stale(self, now_ns: int) -> list[str]:
+        """The inputs stale at ``now_ns`` (empty: every input is fresh)."""
+        return [name for name in self.max_age_ns if not self.fresh(name, now_ns)]
 
 
 @dataclass
@@ -72,6 +119,8 @@ class SlipPrevention:
         self._allowed = True
         self._fresh = True
         self._gave_up_grasp: int | None = None
+        self._now_ns: int | None = None
+        self._tighten_since_ns: int | None = None
 
     # ---- derived -----------------------------------------------------------------------------
     @property
@@ -97,17 +146,26 @@ class SlipPrevention:
         self.state = state
         self.message = why
         self.tighten_requested_at_width = None
+        self._tighten_since_ns = None
+
+    def frame_error(self, sensor_id: str, error: Exception) -> None:
+        """A frame the detector cannot take (e.g. its size changed mid-grasp): back to idle."""
+        self._deactivate("idle", f"sensor {sensor_id}: {error}")
 
     def _start_references(self) -> None:
         for st in self.s.values():
             st.acc = ReferenceAccumulator(self.params.n_reference)
             st.detector = None
         self.state = "referencing"
+        self._tighten_since_ns = None
 
     # ---- inputs ------------------------------------------------------------------------------
-    def on_inputs(self, *, fresh: bool, allowed: bool, grasp_id: int, why_stale: str = "") -> None:
-        """Called every loop with the freshness of every input and the commander's permission."""
+    def on_inputs(self, *, fresh: bool, allowed: bool, grasp_id: int, why_stale: str = "",
+                  now_ns: int | None = None) -> None:
+        """Called every loop with the freshness of every input (see :class:`InputWatch`) and the
+        commander's permission; ``now_ns`` (monotonic ns) times a tightening that starts in this step."""
         self._allowed, self._fresh = allowed, fresh
+        self._now_ns = now_ns
         if not self.enabled:
             return
         if not fresh:
@@ -163,6 +221,13 @@ class SlipPrevention:
             self.message = "tightening not observed in time: taking new slippage references"
             self._start_references()
 
+    def check_tightening(self, now_ns: int) -> None:
+        """Re-reference anyway once a tightening has been waited for longer than ``tighten_timeout_ms``."""
+        since = self._tighten_since_ns
+        if self.state == "tightening" and since is not None and \
+                now_ns - since > ms_to_ns(self.params.tighten_timeout_ms):
+            self.tightening_timeout()
+
     def on_frame(self, sensor_id: str, image: np.ndarray, stamp_ns: int, gripper_width_m: float | None = None
                  ) -> Slip | None:
         """One tactile frame; returns a :class:`Slip` when one is detected (request a tightening)."""
@@ -199,6 +264,7 @@ class SlipPrevention:
             slip = Slip(sensor_id, st.p_bar, zeta, self.slip_count, stamp_ns)
             self.state = "tightening"
             self.tighten_requested_at_width = gripper_width_m
+            self._tighten_since_ns = self._now_ns
             self.message = f"slip on {sensor_id}: p_bar={st.p_bar:.4f} > zeta={zeta:.3f}; tightening"
             return slip
         return None

@@ -1,5 +1,8 @@
 """``t2h autonomy``: slip-prevention partial autonomy (Algorithm 3) over Zenoh.
 
+The Zenoh wiring only: Algorithm 3 and the stale rules are the pure :mod:`.logic` (settings in
+:mod:`.config`), driven here with the service clock's monotonic time.
+
 Inputs: tactile frames of both sensors (latest value, max age), the haptics service's per-sensor
 contact (p against the background, for activation, and eta, so the detector uses the same
 threshold), the commander's robot state (autonomy allowed, grasp id, gripper width and speed),
@@ -12,9 +15,6 @@ autonomy deactivates and says so in its state.
 from __future__ import annotations
 
 import time
-from typing import ClassVar
-
-from pydantic import Field
 
 from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError
@@ -28,33 +28,12 @@ from t2h.schemas.messages import (
     TactileFrame,
 )
 from t2h.services.runtime.cli import run_service
-from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import ServiceSettings
 from t2h.services.runtime.images import frame_to_array
 from t2h.services.runtime.service import Service
 
-from .logic import AutonomyParams, SlipPrevention
-
-
-class AutonomyConfig(Frozen):
-    enabled: bool = Field(True, description="partial autonomy on at start (toggle at runtime: button or query)")
-    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="the two finger sensors")
-    eps_t: float = Field(0.01, gt=0, lt=1, description="touch threshold eps_t on p [-] (paper: 0.01)")
-    n_reference: int = Field(10, ge=1, le=85, description="frames in each slippage reference [frames] (paper: N=10)")
-    c: int = Field(2, ge=1, le=16, description="consecutive binary images in V [frames] (paper: c=2)")
-    delta_s_m: float = Field(0.001, gt=0, le=0.01, description="grasp tightening per slip [m] (paper: 0.001)")
-    max_slips: int = Field(10, ge=1, description="give up after this many slips in one grasp (safety cap; with "
-                           "eps_t = 0.01, zeta = 2^#slip * eps_t reaches 1 after 7 slips, which ends monitoring first)")
-    input: str = Field("raw", pattern="^(raw|jpeg)$", description="tactile stream: raw or jpeg")
-    frame_max_age_ms: float = Field(100.0, gt=0, description="tactile frames older than this are stale [ms]")
-    contact_max_age_ms: float = Field(150.0, gt=0, description="haptics contact older than this is stale [ms]")
-    robot_max_age_ms: float = Field(100.0, gt=0, description="robot state older than this is stale [ms]")
-    tighten_timeout_ms: float = Field(1000.0, gt=0, description="re-reference anyway if the tightening is not seen [ms]")
-    state_rate_hz: float = Field(10.0, gt=0, le=200, description="state publication rate [Hz]")
-
-
-class AutonomySettings(ServiceSettings):
-    section: ClassVar[str] = "autonomy"
-    autonomy: AutonomyConfig = Field(default_factory=AutonomyConfig)
+from .config import AutonomySettings
+from .logic import AutonomyParams, InputWatch, SlipPrevention
 
 
 class AutonomyService(Service):
@@ -62,8 +41,10 @@ class AutonomyService(Service):
 
     def setup(self) -> None:
         cfg = self.cfg = self.settings.autonomy
-        params = AutonomyParams(cfg.eps_t, cfg.n_reference, cfg.c, cfg.delta_s_m, cfg.max_slips)
+        params = AutonomyParams(cfg.eps_t, cfg.n_reference, cfg.c, cfg.delta_s_m, cfg.max_slips,
+                                cfg.tighten_timeout_ms)
         self.logic = SlipPrevention(list(cfg.sensors), params, enabled=cfg.enabled)
+        self.watch = InputWatch(list(cfg.sensors), cfg.frame_max_age_ms, cfg.contact_max_age_ms, cfg.robot_max_age_ms)
         key_fn = keys.tactile_frame if cfg.input == "raw" else keys.tactile_jpeg
         self.frames = {s: self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, cfg.frame_max_age_ms / 1000)
                        for s in cfg.sensors}
@@ -75,9 +56,15 @@ class AutonomyService(Service):
         self.out_slip = self.publisher(keys.slip_event(self.robot), keys.EVENT)
         self.out_state = self.publisher(keys.autonomy_state(self.robot), keys.STATE)
         self.slips_total = 0
-        self._tighten_wall: float | None = None
         self._last_state_key = None
         self._last_state_wall = 0.0
+
+    def now_ns(self, wall: float | None = None) -> int:
+        """The logic's time: monotonic simulated ns, now or at a ``time.monotonic()`` reading ``wall``."""
+        t = self.clock.monotonic()
+        if wall is not None:
+            t -= self.clock.age_s(wall)
+        return int(t * 1e9)
 
     def apply(self, action: str) -> None:
         enabled = {"enable": True, "disable": False, "toggle": not self.logic.enabled}[action]
@@ -105,13 +92,6 @@ class AutonomyService(Service):
         for req in queries:
             req.reply(msg)
 
-    def freshness(self) -> tuple[bool, str]:
-        stale = [f"{s} frames" for s, i in self.frames.items() if i.fresh() is None]
-        stale += [f"{s} contact" for s, i in self.contacts.items() if i.fresh() is None]
-        if self.robot_in.fresh() is None:
-            stale.append("robot state")
-        return (not stale), ", ".join(stale)
-
     def state_message(self) -> AutonomyState:
         lg = self.logic
         # The logic's internal "tightening" (waiting for the gripper) is part of monitoring on the wire;
@@ -123,22 +103,27 @@ class AutonomyService(Service):
 
     def step(self) -> None:
         queries = self.handle_enable()
-        # Decode everything that arrived first: fresh() below only looks at what is decoded.
+        # Decode everything that arrived first: the watch below only knows what is decoded.
         new_frames = {s: inp.take() for s, inp in self.frames.items()}
-        robot = self.robot_in.fresh()
+        for s, recs in new_frames.items():
+            for rec in recs:
+                self.watch.seen(f"{s} frames", self.now_ns(rec.recv_wall))
         for s, inp in self.contacts.items():
             for rec in inp.take():
+                self.watch.seen(f"{s} contact", self.now_ns(rec.recv_wall))
                 self.logic.on_contact(s, rec.msg.p, rec.msg.eta, rec.msg.c, rec.msg.compat)
-        fresh, why = self.freshness()
+        for rec in self.robot_in.take():
+            self.watch.seen("robot state", self.now_ns(rec.recv_wall))
+        now = self.now_ns()
+        stale = self.watch.stale(now)
+        fresh = not stale
+        robot = self.robot_in.last if self.watch.fresh("robot state", now) else None
         self.logic.on_inputs(fresh=fresh, allowed=bool(robot and robot.msg.autonomy_allowed),
-                             grasp_id=robot.msg.grasp_id if robot else self.logic.grasp_id, why_stale=why)
+                             grasp_id=robot.msg.grasp_id if robot else self.logic.grasp_id, why_stale=", ".join(stale),
+                             now_ns=now)
         if robot is not None:
             self.logic.on_gripper(robot.msg.gripper_width_m, robot.msg.gripper_speed_mps)
-        if self.logic.state == "tightening" and self._tighten_wall is not None and \
-                self.clock.age_s(self._tighten_wall) * 1000 > self.cfg.tighten_timeout_ms:
-            self.logic.tightening_timeout()
-        if self.logic.state != "tightening":
-            self._tighten_wall = None
+        self.logic.check_tightening(now)
         for s, recs in new_frames.items():
             for rec in recs:
                 if not fresh:
@@ -153,7 +138,7 @@ class AutonomyService(Service):
                                                robot.msg.gripper_width_m if robot else None)
                 except ValueError as exc:  # e.g. the frame size changed mid-grasp
                     self.log.error("sensor %s: %s; deactivating", s, exc)
-                    self.logic._deactivate("idle", f"sensor {s}: {exc}")
+                    self.logic.frame_error(s, exc)
                     continue
                 if slip is not None:
                     self.on_slip(slip)
@@ -162,7 +147,6 @@ class AutonomyService(Service):
 
     def on_slip(self, slip) -> None:
         self.slips_total += 1
-        self._tighten_wall = time.monotonic()
         self.out_tighten.put(GraspTighten(header=self.out_tighten.header(), delta_m=self.cfg.delta_s_m,
                                           grasp_id=self.logic.grasp_id, slip_count=slip.slip_count))
         self.out_slip.put(SlipEvent(header=self.out_slip.header(slip.stamp_ns), sensor_id=slip.sensor_id,
