@@ -60,11 +60,8 @@ class AutonomyService(Service):
         self._last_state_wall = 0.0
 
     def now_ns(self, wall: float | None = None) -> int:
-        """The logic's time: monotonic simulated ns, now or at a ``time.monotonic()`` reading ``wall``."""
-        t = self.clock.monotonic()
-        if wall is not None:
-            t -= self.clock.age_s(wall)
-        return int(t * 1e9)
+        """The logic's time (:meth:`Clock.monotonic_ns`), now or at a ``time.monotonic()`` reading."""
+        return self.clock.monotonic_ns(wall)
 
     def apply(self, action: str) -> None:
         enabled = {"enable": True, "disable": False, "toggle": not self.logic.enabled}[action]

@@ -59,11 +59,8 @@ class HapticsService(Service):
         self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
 
     def now_ns(self, wall: float | None = None) -> int:
-        """The logic's time: monotonic simulated ns, now or at a ``time.monotonic()`` reading ``wall``."""
-        t = self.clock.monotonic()
-        if wall is not None:
-            t -= self.clock.age_s(wall)
-        return int(t * 1e9)
+        """The logic's time (:meth:`Clock.monotonic_ns`), now or at a ``time.monotonic()`` reading."""
+        return self.clock.monotonic_ns(wall)
 
     # ---- calibration --------------------------------------------------------------------------
     def on_calibration(self, ev: CalibrationEvent | None) -> None:
