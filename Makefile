@@ -19,8 +19,8 @@ $(BIN)/python:
 	@$(PYTHON) -m venv $(VENV)
 
 $(DEMO_STAMP): pyproject.toml | $(BIN)/python
-	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib) into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[plot]'
+	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib, mcap) into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[plot,record]'
 	@touch $@
 	@echo "[setup] done: $$(du -sh $(VENV) | cut -f1) in $(VENV)"
 
@@ -32,8 +32,8 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting and simulated-robot extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot and recording extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,record]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)

@@ -30,7 +30,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     # tools
     "calibrate": ("t2h.services.tools.calibrate", "ask the haptics service to calibrate and wait for it"),
     "health": ("t2h.services.tools.health", "which services are alive, and their health messages"),
-    "record": ("t2h.services.tools.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    "record": ("t2h.services.recorder.service", "record every stream (or a subset) into one MCAP file; --info FILE"),
+    "inspect": ("t2h.services.tools.inspect", "what an MCAP recording holds: streams, counts, rates, gaps"),
+    "replay": ("t2h.services.tools.replay", "republish a recording on Zenoh; through haptics/autonomy, compare f"),
+    "view": ("t2h.services.tools.view", "live Foxglove WebSocket view of a running system (loopback by default)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),
     "bench": ("t2h.bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MAPPED = {"schemas": "t2h.schemas", "services": "t2h.services", "bench": "t2h.bench", "t2h": "t2h"}
 LIBRARIES = {"runtime", "tactile"}
 SERVICES = {"sensor", "haptics", "autonomy", "sim", "command.quest_bridge", "command.commander",
-            "command.script_operator"}
+            "command.script_operator", "recorder"}
 
 
 def pyproject() -> dict:

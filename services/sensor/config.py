@@ -74,7 +74,7 @@ class UvcConfig(Frozen):
 
 
 class ReplayConfig(Frozen):
-    """A recorded folder (``t2h record``) played at its recorded timing."""
+    """A recorded folder (index.csv + PNGs, the pre-MCAP ``t2h record`` format) played at its recorded timing."""
 
     driver: Literal["replay"] = Field("replay", description="a recording played at its recorded pace")
     path: str | None = Field(None, description="recorded folder (required; a one-sensor recording plays under "

@@ -1,5 +1,7 @@
-"""The folder format of tactile recordings (version 1): written by ``t2h record``, played by the
-sensor's ``replay`` driver. Pure file I/O, no Zenoh.
+"""The folder format of tactile recordings (version 1): what ``t2h record`` wrote before it wrote MCAP
+files. Folders people already made stay usable: the sensor's ``replay`` driver plays them, ``t2h
+replay`` republishes them, ``t2h record --convert FOLDER OUT.mcap`` turns one into an MCAP file, and
+:class:`RecordingWriter` still writes the format (tests, tools). Pure file I/O, no Zenoh.
 
 Layout::
 

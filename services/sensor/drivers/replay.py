@@ -1,6 +1,6 @@
 """``replay``: plays a recorded folder of tactile frames at their recorded timing.
 
-The folder format (``index.csv`` + PNGs, written by ``t2h record``) is described in
+The folder format (``index.csv`` + PNGs, written by ``t2h record`` before it wrote MCAP) is described in
 :mod:`t2h.services.tactile.recording`.
 
 Playback: frame *i* is due ``stamp_i - stamp_0`` simulated seconds after the first one, so intervals
