@@ -1,0 +1,483 @@
+"""``t2h replay FILE``: republish a recording on Zenoh, and run it through the haptics and autonomy services.
+
+Sources: an MCAP file of ``t2h record``, or an old tactile recording folder (index.csv + PNGs: its
+frames). Messages are republished as they were recorded (same header: seq, stamp, source), in file
+order, at the recorded timing scaled by ``--speed`` (``--speed 0``: no timing, as fast as the consumers
+allow). ``--keys`` chooses the streams (patterns below ``t2h/<robot>/``); the default leaves out what
+would act on a live system or confuse its monitors (``operator/**``, ``ctl/**``, ``health/**``):
+name them to replay them.
+
+``--services haptics[,autonomy]`` runs the recording through fresh services: a private router on a
+free loopback port, the services started as children with the configuration recorded in the file
+(``config/<section>`` metadata; ``--set haptics.alpha=500`` on top), and only their inputs replayed:
+the tactile frames, the calibration and autonomy requests and the robot state. The replay then goes
+in lockstep: each group of frames (one per sensor) waits for the haptics feedback computed from it
+(``--ack-timeout``), and a calibration request for the calibration to start, so no frame is dropped
+and the order of requests and frames is the recorded one. It collects, per frame group, the feedback
+f, p and state, and every slip event, into ``--out`` (JSON), and:
+
+- ``--compare [OTHER.json]`` plots this run's f against the recording's own f (or another run's) in
+  one figure;
+- ``--check EXPECTED.json`` exits 1 unless f of every frame group and every slip event are exactly
+  the expected ones (the regression test of Algorithms 1-3; ``--write-expected`` regenerates it).
+
+Usage::
+
+    t2h replay session.mcap --keys 'tactile/**'                      # into a running system
+    t2h replay recordings/press1 --services haptics --set haptics.alpha=500 --compare
+    t2h replay tests/data/grasp_slip.mcap --services haptics,autonomy --check tests/data/grasp_slip.expected.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import zenoh
+
+from t2h.schemas import keys
+from t2h.schemas.codec import DecodeError, Message, decode
+from t2h.schemas.messages import CalibrationRequest, CalibrationStatus, HapticFeedback, Header, SlipEvent, TactileFrame
+from t2h.services.recorder import mcapfile
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.launcher import ProcessGroup, free_port
+from t2h.services.runtime.service import open_session
+
+DEFAULT_KEYS = ["tactile/**", "haptics/**", "autonomy/**", "robot/**", "sim/**"]
+SERVICE_INPUTS = {"haptics": ["tactile/*/frame", "tactile/*/jpeg", "ctl/haptics/calibrate"],
+                  "autonomy": ["tactile/*/frame", "tactile/*/jpeg", "robot/state", "ctl/autonomy/enable"]}
+
+
+@dataclass
+class Item:
+    """One message to republish: ``log_ns`` when it was recorded (for the timing)."""
+
+    key: str
+    msg: Message
+    log_ns: int
+
+
+@dataclass
+class Source:
+    robot: str
+    items: Iterator[Item]
+    configs: dict[str, dict] = field(default_factory=dict)
+    path: str = ""
+    has_calibration_request: bool = False
+    want: object = None  # key -> bool: the keys worth decoding (set by the replay)
+
+
+def open_source(path: str, robot: str | None = None) -> Source:
+    """An MCAP file or an old recording folder, as a stream of messages in recorded order."""
+    p = Path(path)
+    if p.is_dir():
+        return _folder(p, robot)
+    meta = {name: mcapfile.metadata_json(m) for name, m in mcapfile.read_metadata(p).items()}
+    rec_robot = meta.get("t2h", {}).get("robot", "panda")
+    configs = {n.split("/", 1)[1]: v for n, v in meta.items() if n.startswith("config/")}
+
+    def items() -> Iterator[Item]:
+        for rec in mcapfile.scan(p):
+            if src.want is not None and not src.want(rec.key):
+                continue
+            try:
+                msg = rec.decode()
+            except DecodeError as exc:
+                print(f"t2h replay: skipped a message on {rec.key}: {exc}", file=sys.stderr)
+                continue
+            if msg is not None:
+                yield Item(rec.key, msg, rec.log_time)
+
+    has_cal = any(True for _ in mcapfile.scan(p, topics={"/" + keys.calibrate(rec_robot)}))
+    src = Source(rec_robot, items(), configs, str(p), has_cal)
+    return src
+
+
+def _folder(p: Path, robot: str | None) -> Source:
+    import cv2
+
+    from t2h.services.tactile.recording import read_index
+
+    rows = read_index(p)
+    meta_path = p / "recording.json"
+    rec_robot = robot or (json.loads(meta_path.read_text()).get("robot", "panda") if meta_path.exists() else "panda")
+
+    def items() -> Iterator[Item]:
+        for row in rows:
+            img = cv2.imread(str(p / row.file), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                print(f"t2h replay: cannot read {row.file}; skipped", file=sys.stderr)
+                continue
+            h, w = img.shape[:2]
+            msg = TactileFrame(header=Header(seq=row.seq, stamp_ns=row.stamp_ns, source="recording"),
+                               sensor_id=row.sensor_id, height=h, width=w, pixel_format="gray8" if img.ndim == 2 else "bgr8",
+                               frame_index=row.frame_index, data=img.tobytes())
+            yield Item(keys.tactile_frame(rec_robot, row.sensor_id), msg, row.stamp_ns)
+
+    return Source(rec_robot, items(), {}, str(p), False)
+
+
+def matcher(robot: str, patterns: list[str]):
+    exprs = [zenoh.KeyExpr(keys.below(robot, pat)) for pat in patterns]
+
+    def match(key: str) -> bool:
+        k = zenoh.KeyExpr(key)
+        return any(e.includes(k) for e in exprs)
+
+    return match
+
+
+def service_overrides(section: str, config: dict) -> list[str]:
+    """``--set`` items that give a service its recorded table (``haptics.alpha=1000.0`` ...)."""
+    out = []
+    for name, value in (config.get(section) or {}).items():
+        if value is None:
+            continue
+        out.append(f"{section}.{name}={json.dumps(value)}")
+    return out
+
+
+# ---- collecting what the services publish ----------------------------------------------------------------
+class Results:
+    """The services' answers: feedback per frame group, slip events, calibration status (callbacks
+    only decode and append)."""
+
+    def __init__(self, session, robot: str):
+        self.lock = threading.Lock()
+        self.feedback: list[HapticFeedback] = []
+        self.slips: list[SlipEvent] = []
+        self.calibration: list[CalibrationStatus] = []
+        self.changed = threading.Condition(self.lock)
+        self._subs = [session.declare_subscriber(keys.haptic_feedback(robot), self._cb(HapticFeedback, self.feedback)),
+                      session.declare_subscriber(keys.slip_event(robot), self._cb(SlipEvent, self.slips)),
+                      session.declare_subscriber(keys.calibration_status(robot),
+                                                 self._cb(CalibrationStatus, self.calibration))]
+
+    def _cb(self, model, into: list):
+        def on(sample):
+            try:
+                msg = decode(sample.payload.to_bytes(), model)
+            except DecodeError:
+                return
+            with self.changed:
+                into.append(msg)
+                self.changed.notify_all()
+        return on
+
+    def wait(self, pred, timeout_s: float) -> bool:
+        with self.changed:
+            return self.changed.wait_for(pred, timeout_s)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def covers(fb: HapticFeedback, stamps: dict[str, int]) -> bool:
+    return all(fb.frame_stamps_ns.get(s) == t for s, t in stamps.items())
+
+
+def feedback_by_group(feedback: list[HapticFeedback], groups: list[dict[str, int]]) -> list[dict]:
+    """For each frame group, the first feedback computed from exactly those frames (None if none)."""
+    index: dict[tuple, HapticFeedback] = {}
+    for fb in feedback:
+        index.setdefault(tuple(sorted(fb.frame_stamps_ns.items())), fb)
+    out = []
+    for g in groups:
+        fb = next((f for k, f in index.items() if all(dict(k).get(s) == t for s, t in g.items())), None) \
+            if len(g) < 2 else index.get(tuple(sorted(g.items())))
+        out.append({"stamps": g, "f": None if fb is None else fb.amplitude, "p": None if fb is None else fb.p,
+                    "state": None if fb is None else fb.state})
+    return out
+
+
+def slip_rows(slips: list[SlipEvent]) -> list[dict]:
+    return [{"sensor_id": s.sensor_id, "stamp_ns": s.header.stamp_ns, "slip_count": s.slip_count, "p_bar": s.p_bar,
+             "zeta": s.zeta, "grasp_id": s.grasp_id} for s in slips]
+
+
+# ---- the replay -------------------------------------------------------------------------------------------
+class Replayer:
+    def __init__(self, session, source: Source, match, speed: float, lockstep: Results | None,
+                 ack_timeout_s: float, sensors: list[str] | None = None):
+        self.session = session
+        self.source = source
+        self.match = match
+        self.speed = speed
+        self.results = lockstep
+        self.ack_timeout_s = ack_timeout_s
+        self.pubs: dict[str, object] = {}
+        self.published = 0
+        self.groups: list[dict[str, int]] = []
+        self.unacked = 0
+        self._t0_log: int | None = None
+        self._t0_wall = 0.0
+        self.stop = threading.Event()
+        source.want = match
+
+    def _pub(self, key: str):
+        pub = self.pubs.get(key)
+        if pub is None:
+            spec = keys.spec_of(self.source.robot, key)
+            qos = spec.qos if spec is not None else keys.STATE
+            pub = self.pubs[key] = self.session.declare_publisher(key, **qos.publisher_kwargs())
+        return pub
+
+    def _due(self, log_ns: int) -> None:
+        if self.speed <= 0:
+            return
+        if self._t0_log is None:
+            self._t0_log, self._t0_wall = log_ns, time.monotonic()
+        delay = self._t0_wall + (log_ns - self._t0_log) / 1e9 / self.speed - time.monotonic()
+        if delay > 0:
+            self.stop.wait(delay)
+
+    def _put(self, item: Item) -> None:
+        self._pub(item.key).put(item.msg.encode())
+        self.published += 1
+
+    def _flush(self, group: list[Item]) -> None:
+        if not group:
+            return
+        stamps = {it.msg.sensor_id: it.msg.header.stamp_ns for it in group}
+        for it in group:
+            self._put(it)
+        self.groups.append(stamps)
+        if self.results is not None and not self.results.wait(
+                lambda: any(covers(f, stamps) for f in self.results.feedback[-50:]), self.ack_timeout_s):
+            self.unacked += 1
+        group.clear()
+
+    def _request(self, item: Item) -> None:
+        """A calibration request: published, then (lockstep) waited for until the calibration runs."""
+        before = len(self.results.calibration) if self.results is not None else 0
+        self._put(item)
+        if self.results is not None and isinstance(item.msg, CalibrationRequest):
+            if not self.results.wait(lambda: any(c.state == "calibrating" for c in self.results.calibration[before:]),
+                                     self.ack_timeout_s):
+                self.unacked += 1
+
+    def run(self) -> None:
+        group: list[Item] = []
+        for item in self.source.items:
+            if self.stop.is_set():
+                break
+            if not self.match(item.key):
+                continue
+            self._due(item.log_ns)
+            if isinstance(item.msg, TactileFrame):
+                if any(g.msg.sensor_id == item.msg.sensor_id for g in group):
+                    self._flush(group)
+                group.append(item)
+            elif isinstance(item.msg, CalibrationRequest):
+                self._flush(group)
+                self._request(item)
+            else:
+                self._put(item)
+        self._flush(group)
+
+    def close(self) -> None:
+        for pub in self.pubs.values():
+            pub.undeclare()
+
+
+# ---- comparing ----------------------------------------------------------------------------------------------
+def recorded_results(path: str, robot: str, groups: list[dict[str, int]]) -> dict | None:
+    """The feedback and slips the recording itself holds (what the live services published then)."""
+    if Path(path).is_dir():
+        return None
+    fb, slips = [], []
+    for rec in mcapfile.scan(path, topics={"/" + keys.haptic_feedback(robot), "/" + keys.slip_event(robot)}):
+        msg = rec.decode()
+        (fb if isinstance(msg, HapticFeedback) else slips).append(msg)
+    if not fb:
+        return None
+    return {"feedback": feedback_by_group(fb, groups), "slips": slip_rows(slips)}
+
+
+def check(result: dict, expected: dict) -> list[str]:
+    """Differences between two runs: f per frame group (exact) and the slip events (exact)."""
+    problems = []
+    exp = {json.dumps(r["stamps"], sort_keys=True): r for r in expected["feedback"]}
+    got = {json.dumps(r["stamps"], sort_keys=True): r for r in result["feedback"]}
+    missing = [k for k in exp if k not in got]
+    if missing:
+        problems.append(f"{len(missing)} expected frame groups were not replayed (first: {missing[0]})")
+    for k, e in exp.items():
+        g = got.get(k)
+        if g is not None and (g["f"] != e["f"] or g["state"] != e["state"]):
+            problems.append(f"frames {k}: f={g['f']!r} ({g['state']}), expected f={e['f']!r} ({e['state']})")
+    if result["slips"] != expected["slips"]:
+        problems.append(f"slip events differ: got {result['slips']}, expected {expected['slips']}")
+    return problems
+
+
+def plot_compare(runs: dict[str, dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    t0 = None
+    for label, run in runs.items():
+        pts = [(max(r["stamps"].values()), r["f"]) for r in run["feedback"] if r["f"] is not None and r["stamps"]]
+        if not pts:
+            continue
+        t0 = min(p[0] for p in pts) if t0 is None else t0
+        ax.plot([(t - t0) / 1e9 for t, _ in pts], [f for _, f in pts], label=label, lw=1.2)
+        for s in run.get("slips", []):
+            ax.axvline((s["stamp_ns"] - t0) / 1e9, color="tab:red", alpha=0.35, lw=1)
+    ax.set_xlabel("time [s] (frame acquisition stamps)")
+    ax.set_ylabel("haptic feedback f")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_services(args, source: Source, services: list[str]) -> dict:
+    """Replay the recording's inputs through fresh services on a private router; return the results."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {"T2H_ZENOH__CONNECT": json.dumps([endpoint]), "T2H_ROBOT": source.robot}
+    logs = Path(args.logs or tempfile.mkdtemp(prefix="t2h-replay-"))
+    group = ProcessGroup(logs, env)
+    session = results = replayer = None
+    try:
+        group.start("router", ["router", "--set", f'router.listen=["{endpoint}"]'])
+        for svc in services:
+            sets = service_overrides(svc, source.configs.get(svc, {}))
+            if svc == "haptics" and not source.has_calibration_request:
+                sets.append("haptics.calibrate_on_start=true")  # nothing in the recording asks for it
+            sets += [o for o in args.overrides if o.split(".")[0] in (svc, "health_rate_hz", "log_level")]
+            group.start(svc, [svc, *sum((["--set", s] for s in sets), [])])
+        session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
+        results = Results(session, source.robot)
+        deadline = time.monotonic() + 60
+        alive = keys.alive_service(source.robot, "*")
+        while True:  # every service is up (its liveliness token) before the first frame goes out
+            up = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get(alive, timeout=2) if r.ok}
+            if set(services) <= up:
+                break
+            dead = group.dead()
+            if dead or time.monotonic() > deadline:
+                why = f"{dead[0].name} exited:\n{dead[0].tail()}" if dead else "services did not start within 60 s"
+                raise RuntimeError(why)
+            time.sleep(0.2)
+        time.sleep(0.5)  # their subscriptions reach the router (matching is not visible from here)
+        inputs = sorted({k for s in services for k in SERVICE_INPUTS[s]})
+        replayer = Replayer(session, source, matcher(source.robot, inputs), args.speed, results, args.ack_timeout)
+        t0 = time.monotonic()
+        replayer.run()
+        time.sleep(0.5)  # the last answers arrive
+        with results.lock:
+            fb, slips = list(results.feedback), list(results.slips)
+        print(f"t2h replay: {replayer.published} messages, {len(replayer.groups)} frame groups in "
+              f"{time.monotonic() - t0:.1f} s; {replayer.unacked} not acknowledged in time", file=sys.stderr)
+        return {"source": source.path, "services": services, "settings": args.overrides,
+                "unacked": replayer.unacked, "feedback": feedback_by_group(fb, replayer.groups),
+                "slips": slip_rows(slips), "groups": replayer.groups}
+    finally:
+        if replayer is not None:
+            replayer.close()
+        if results is not None:
+            results.close()
+        if session is not None:
+            session.close()
+        codes = group.stop()
+        bad = {k: v for k, v in codes.items() if v not in (0, None)}
+        if bad:
+            print(f"t2h replay: children that did not exit cleanly: {bad} (logs in {logs})", file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="t2h replay", description=__doc__.split("\n\n")[0],
+                                epilog=__doc__.split("\n\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", help="an MCAP file of `t2h record`, or an old recording folder (index.csv + PNGs)")
+    p.add_argument("--keys", help="comma-separated key patterns below t2h/<robot>/ to republish "
+                   f"(default {','.join(DEFAULT_KEYS)})")
+    p.add_argument("--speed", type=float, default=1.0, help="timing factor (2 = twice as fast); 0 = as fast as "
+                   "the consumers allow")
+    p.add_argument("--robot", help="robot id of an old folder (default: its recording.json, else panda)")
+    p.add_argument("--services", help="run the recording through fresh services: haptics or haptics,autonomy")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --services: a setting of a service on top of the recorded one (haptics.alpha=500)")
+    p.add_argument("--ack-timeout", type=float, default=3.0, help="lockstep: wait this long for an answer [s]")
+    p.add_argument("--out", help="with --services: results JSON (default out/replay/<name>.json)")
+    p.add_argument("--compare", nargs="?", const="recorded", metavar="OTHER.json",
+                   help="plot this run's f against the recording's own (or OTHER.json's) in one PNG")
+    p.add_argument("--check", metavar="EXPECTED.json", help="exit 1 unless f per frame group and the slip events "
+                   "are exactly EXPECTED's")
+    p.add_argument("--write-expected", metavar="EXPECTED.json", help="write this run as the expectation of --check")
+    p.add_argument("--logs", help="folder for the children's logs (default: a temporary one)")
+    p.add_argument("--connect", help="router endpoint to publish to without --services (default tcp/127.0.0.1:7447)")
+    args = p.parse_args(argv)
+    try:
+        source = open_source(args.source, args.robot)
+    except (OSError, ValueError) as exc:
+        p.exit(2, f"t2h replay: {exc}\n")
+    if args.services:
+        services = [s.strip() for s in args.services.split(",") if s.strip()]
+        unknown = [s for s in services if s not in SERVICE_INPUTS]
+        if unknown:
+            p.error(f"--services: {unknown} (choose from {sorted(SERVICE_INPUTS)})")
+        try:
+            result = run_services(args, source, services)
+        except RuntimeError as exc:
+            print(f"t2h replay: {exc}", file=sys.stderr)
+            return 1
+        out = Path(args.out or Path("out/replay") / (Path(args.source).stem + ".json"))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1) + "\n")
+        print(f"t2h replay: results in {out}", file=sys.stderr)
+        if args.write_expected:
+            exp = {"source": Path(args.source).name, "services": services, "settings": args.overrides,
+                   "feedback": result["feedback"], "slips": result["slips"]}
+            Path(args.write_expected).write_text(json.dumps(exp, indent=1) + "\n")
+            print(f"t2h replay: expectation written to {args.write_expected}", file=sys.stderr)
+        if args.compare:
+            other = recorded_results(args.source, source.robot, result["groups"]) if args.compare == "recorded" \
+                else json.loads(Path(args.compare).read_text())
+            if other is None:
+                print("t2h replay: the recording holds no feedback to compare with; run once with --out A.json, "
+                      "then again with --compare A.json", file=sys.stderr)
+            else:
+                png = out.with_suffix(".png")
+                label = " ".join(args.overrides) or "recorded settings"
+                plot_compare({"recorded" if args.compare == "recorded" else Path(args.compare).stem: other,
+                              f"replay ({label})": result}, png, f"f per frame group: {Path(args.source).name}")
+                print(f"t2h replay: comparison plot {png}", file=sys.stderr)
+        if args.check:
+            problems = check(result, json.loads(Path(args.check).read_text()))
+            for line in problems[:20]:
+                print("MISMATCH " + line, file=sys.stderr)
+            print(f"t2h replay --check: {'FAILED' if problems else 'ok'} ({len(result['feedback'])} frame groups, "
+                  f"{len(result['slips'])} slip events)", file=sys.stderr)
+            return 1 if problems else 0
+        return 0
+    match = matcher(source.robot, [k.strip() for k in args.keys.split(",")] if args.keys else DEFAULT_KEYS)
+    conf = ZenohConfig(mode="client", connect=[args.connect] if args.connect else ["tcp/127.0.0.1:7447"])
+    session = open_session(conf)
+    replayer = Replayer(session, source, match, args.speed, None, args.ack_timeout)
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: replayer.stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: replayer.stop.set())
+    try:
+        replayer.run()
+    finally:
+        replayer.close()
+        session.close()
+    print(f"t2h replay: {replayer.published} messages republished", file=sys.stderr)
+    return 0
