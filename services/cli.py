@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("t2h.services.recorder.service", "record every stream (or a subset) into one MCAP file; --info FILE"),
     "inspect": ("t2h.services.tools.inspect", "what an MCAP recording holds: streams, counts, rates, gaps"),
     "replay": ("t2h.services.tools.replay", "republish a recording on Zenoh; through haptics/autonomy, compare f"),
+    "sample-session": ("t2h.services.tools.sample_session", "record the small grasp-with-slip session of the replay test"),
     "view": ("t2h.services.tools.view", "live Foxglove WebSocket view of a running system (loopback by default)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),

@@ -50,6 +50,12 @@ from t2h.services.runtime.launcher import ProcessGroup, free_port
 from t2h.services.runtime.service import open_session
 
 DEFAULT_KEYS = ["tactile/**", "haptics/**", "autonomy/**", "robot/**", "sim/**"]
+#: A lockstep replay has no real-time meaning: a stall of this machine must not make an input stale
+#: (the stale rules are tested on their own; a recording without gaps gives the same results with or
+#: without them). A user's --set still wins.
+NOT_REAL_TIME = {"haptics": ["haptics.frame_max_age_ms=600000"],
+                 "autonomy": ["autonomy.frame_max_age_ms=600000", "autonomy.contact_max_age_ms=600000",
+                              "autonomy.robot_max_age_ms=600000"]}
 SERVICE_INPUTS = {"haptics": ["tactile/*/frame", "tactile/*/jpeg", "ctl/haptics/calibrate"],
                   "autonomy": ["tactile/*/frame", "tactile/*/jpeg", "robot/state", "ctl/autonomy/enable"]}
 
@@ -242,17 +248,16 @@ class Replayer:
         self._pub(item.key).put(item.msg.encode())
         self.published += 1
 
-    def _flush(self, group: list[Item]) -> None:
+    def _ack(self, group: dict[str, int]) -> None:
+        """Lockstep: wait until the haptics feedback computed from this frame group has arrived."""
         if not group:
             return
-        stamps = {it.msg.sensor_id: it.msg.header.stamp_ns for it in group}
-        for it in group:
-            self._put(it)
+        stamps = dict(group)
         self.groups.append(stamps)
+        group.clear()
         if self.results is not None and not self.results.wait(
                 lambda: any(covers(f, stamps) for f in self.results.feedback[-50:]), self.ack_timeout_s):
             self.unacked += 1
-        group.clear()
 
     def _request(self, item: Item) -> None:
         """A calibration request: published, then (lockstep) waited for until the calibration runs."""
@@ -264,7 +269,9 @@ class Replayer:
                 self.unacked += 1
 
     def run(self) -> None:
-        group: list[Item] = []
+        # Everything goes out in file order (the order the recorder received it); a frame group is one
+        # frame per sensor, and the next group starts only once the current one is answered.
+        group: dict[str, int] = {}
         for item in self.source.items:
             if self.stop.is_set():
                 break
@@ -272,15 +279,16 @@ class Replayer:
                 continue
             self._due(item.log_ns)
             if isinstance(item.msg, TactileFrame):
-                if any(g.msg.sensor_id == item.msg.sensor_id for g in group):
-                    self._flush(group)
-                group.append(item)
+                if item.msg.sensor_id in group:
+                    self._ack(group)
+                self._put(item)
+                group[item.msg.sensor_id] = item.msg.header.stamp_ns
             elif isinstance(item.msg, CalibrationRequest):
-                self._flush(group)
+                self._ack(group)
                 self._request(item)
             else:
                 self._put(item)
-        self._flush(group)
+        self._ack(group)
 
     def close(self) -> None:
         for pub in self.pubs.values():
@@ -360,6 +368,7 @@ def run_services(args, source: Source, services: list[str]) -> dict:
             sets = service_overrides(svc, source.configs.get(svc, {}))
             if svc == "haptics" and not source.has_calibration_request:
                 sets.append("haptics.calibrate_on_start=true")  # nothing in the recording asks for it
+            sets += NOT_REAL_TIME[svc]
             sets += [o for o in args.overrides if o.split(".")[0] in (svc, "health_rate_hz", "log_level")]
             group.start(svc, [svc, *sum((["--set", s] for s in sets), [])])
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
