@@ -27,6 +27,8 @@ class HapticsConfig(Frozen):
     calibration_timeout_s: float = Field(
         5.0, gt=0, description="calibration fails if a sensor sends no frame for this long [s]")
     publish_contact: bool = Field(True, description="publish per-sensor p on tactile/<sensor>/contact")
+    variation_rate_hz: float = Field(5.0, ge=0, le=60, description="variation images for live views, at most this "
+                                     "rate and only while someone subscribes [Hz]; 0 = never")
     slip_pattern: bool = Field(
         False, description="signal each autonomy slip event as a distinct pulse pattern (false = the paper)")
     slip_pattern_ms: float = Field(300.0, gt=0, le=5000, description="duration of the slip pattern [ms]")

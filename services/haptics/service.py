@@ -34,6 +34,7 @@ from t2h.services.runtime.service import Service
 
 from .config import HapticsSettings
 from .logic import CalibrationEvent, CalibrationState, HapticsLogic
+from .variation import VariationImages
 
 
 class HapticsService(Service):
@@ -57,6 +58,7 @@ class HapticsService(Service):
         self._last_status_wall = 0.0
         self.feedback_count = 0
         self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
+        self.variation = VariationImages(self, list(cfg.sensors), cfg.variation_rate_hz)
 
     def now_ns(self, wall: float | None = None) -> int:
         """The logic's time (:meth:`Clock.monotonic_ns`), now or at a ``time.monotonic()`` reading."""
@@ -115,6 +117,8 @@ class HapticsService(Service):
                 if use == "rejected":
                     continue
                 new = True
+                if use == "contact":  # a live view's variation image (only while one is watched)
+                    self.variation.offer(sid, self.logic.tracks[sid], img, msg.header.stamp_ns, self.now_ns())
                 out = self.out_contact.get(sid)
                 if use == "contact" and out is not None:
                     t = self.logic.tracks[sid]
