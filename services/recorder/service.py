@@ -206,7 +206,13 @@ class RecordService(Service):
         writer = getattr(self, "writer", None)
         if writer is None or writer.closed:
             return
-        self._drain(budget_s=None)
+        # A writer far behind must still finish within a launcher's stop timeout: write what it can in
+        # stop_drain_s, count the rest as dropped, then the summary and index.
+        self._drain(budget_s=self.cfg.stop_drain_s)
+        with self._qlock:
+            for item in self._queue:
+                self.tally.drop(item[1])
+            self._queue.clear()
         writer.metadata("summary", self.tally.as_dict())
         for key, h in sorted(self.health.items()):
             writer.metadata(f"health/{key[len(self.prefix) + len('health/'):]}", h.model_dump(mode="json"))
