@@ -43,19 +43,33 @@ import zenoh
 
 from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError, Message, decode
-from t2h.schemas.messages import CalibrationRequest, CalibrationStatus, HapticFeedback, Header, SlipEvent, TactileFrame
+from t2h.schemas.messages import (
+    AutonomyState,
+    CalibrationRequest,
+    CalibrationStatus,
+    HapticFeedback,
+    Header,
+    Health,
+    SlipEvent,
+    TactileFrame,
+)
 from t2h.services.recorder import mcapfile
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.launcher import ProcessGroup, free_port
 from t2h.services.runtime.service import open_session
 
 DEFAULT_KEYS = ["tactile/**", "haptics/**", "autonomy/**", "robot/**", "sim/**"]
-#: A lockstep replay has no real-time meaning: a stall of this machine must not make an input stale
-#: (the stale rules are tested on their own; a recording without gaps gives the same results with or
-#: without them). A user's --set still wins.
-NOT_REAL_TIME = {"haptics": ["haptics.frame_max_age_ms=600000"],
+#: A lockstep replay has no real-time meaning: a stall of this machine, or the replay waiting for an
+#: answer, must not make an input stale nor run out a timeout. The results are the recording's as long
+#: as no such rule fired in it (the sample session is recorded with the tightening timeout off for that
+#: reason; a recording in which one fired replays differently there). A user's --set still wins.
+NOT_REAL_TIME = {"haptics": ["haptics.frame_max_age_ms=600000", "haptics.calibration_timeout_s=600"],
                  "autonomy": ["autonomy.frame_max_age_ms=600000", "autonomy.contact_max_age_ms=600000",
-                              "autonomy.robot_max_age_ms=600000"]}
+                              "autonomy.robot_max_age_ms=600000", "autonomy.tighten_timeout_ms=600000"]}
+#: --speed with --services: 0 = no timing at all, each message as soon as the previous one is answered.
+SERVICES_SPEED = 0.0
+#: How the lockstep sees the autonomy finish a step (observation only: no effect on its results).
+AUTONOMY_ACK = ["health_rate_hz=100", "autonomy.state_rate_hz=200"]
 SERVICE_INPUTS = {"haptics": ["tactile/*/frame", "tactile/*/jpeg", "ctl/haptics/calibrate"],
                   "autonomy": ["tactile/*/frame", "tactile/*/jpeg", "robot/state", "ctl/autonomy/enable"]}
 
@@ -151,19 +165,25 @@ def service_overrides(section: str, config: dict) -> list[str]:
 
 # ---- collecting what the services publish ----------------------------------------------------------------
 class Results:
-    """The services' answers: feedback per frame group, slip events, calibration status (callbacks
-    only decode and append)."""
+    """The services' answers: feedback, slip events, calibration status, the per-sensor contact (counted:
+    the autonomy reads it), and the autonomy's health and state (its lockstep acknowledgement). The
+    callbacks only decode and append."""
 
-    def __init__(self, session, robot: str):
+    def __init__(self, session, robot: str, sensors: list[str]):
         self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)
         self.feedback: list[HapticFeedback] = []
         self.slips: list[SlipEvent] = []
         self.calibration: list[CalibrationStatus] = []
-        self.changed = threading.Condition(self.lock)
-        self._subs = [session.declare_subscriber(keys.haptic_feedback(robot), self._cb(HapticFeedback, self.feedback)),
-                      session.declare_subscriber(keys.slip_event(robot), self._cb(SlipEvent, self.slips)),
-                      session.declare_subscriber(keys.calibration_status(robot),
-                                                 self._cb(CalibrationStatus, self.calibration))]
+        self.contacts = 0
+        self.autonomy_taken: list[tuple[int, int]] = []  # (health stamp, samples the autonomy has taken)
+        self.autonomy_state_ns = 0  # stamp of its newest state message (published at the end of a step)
+        subs = [(keys.haptic_feedback(robot), HapticFeedback, self.feedback), (keys.slip_event(robot), SlipEvent, self.slips),
+                (keys.calibration_status(robot), CalibrationStatus, self.calibration)]
+        self._subs = [session.declare_subscriber(k, self._cb(m, into)) for k, m, into in subs]
+        self._subs += [session.declare_subscriber(keys.tactile_contact(robot, s), self._on_contact) for s in sensors]
+        self._subs += [session.declare_subscriber(keys.health(robot, "autonomy", "autonomy"), self._on_health),
+                       session.declare_subscriber(keys.autonomy_state(robot), self._on_state)]
 
     def _cb(self, model, into: list):
         def on(sample):
@@ -175,6 +195,35 @@ class Results:
                 into.append(msg)
                 self.changed.notify_all()
         return on
+
+    def _on_contact(self, sample) -> None:
+        with self.changed:
+            self.contacts += 1
+
+    def _on_health(self, sample) -> None:
+        try:
+            h = decode(sample.payload.to_bytes(), Health)
+        except DecodeError:
+            return
+        with self.changed:
+            # every sample it took from its inputs (decoded or not) or dropped from a full buffer
+            self.autonomy_taken.append((h.header.stamp_ns, h.counters.get("msgs_in", 0) + h.counters.get("dropped_in", 0)))
+            del self.autonomy_taken[:-20]
+            self.changed.notify_all()
+
+    def _on_state(self, sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), AutonomyState)
+        except DecodeError:
+            return
+        with self.changed:
+            self.autonomy_state_ns = max(self.autonomy_state_ns, st.header.stamp_ns)
+            self.changed.notify_all()
+
+    def autonomy_done(self, n: int) -> bool:
+        """The autonomy has taken ``n`` samples and finished the step that took them: a health message
+        counts them, and a state message (the end of a step) is stamped after that health message."""
+        return any(taken >= n and self.autonomy_state_ns > stamp for stamp, taken in self.autonomy_taken)
 
     def wait(self, pred, timeout_s: float) -> bool:
         with self.changed:
@@ -209,23 +258,55 @@ def slip_rows(slips: list[SlipEvent]) -> list[dict]:
 
 
 # ---- the replay -------------------------------------------------------------------------------------------
+def other_stream(robot: str, frame: TactileFrame) -> tuple[str, TactileFrame]:
+    """The same pixels on the other tactile stream (raw <-> jpeg key), for the autonomy in lockstep: a
+    JPEG is decoded exactly as the autonomy would decode it; a raw frame goes unchanged (a raw-encoded
+    TactileFrame on the jpeg key)."""
+    if frame.encoding == "jpeg":
+        from t2h.services.runtime.images import frame_to_array
+
+        img = frame_to_array(frame)
+        raw = frame.model_copy(update={"encoding": "raw", "data": img.tobytes()})
+        return keys.tactile_frame(robot, frame.sensor_id), raw
+    return keys.tactile_jpeg(robot, frame.sensor_id), frame
+
+
 class Replayer:
+    """Publishes a source's matching messages in file order, at the recorded timing (``speed``).
+
+    Lockstep (``results`` given): a frame group (one frame per sensor) goes to the haptics service and
+    the next one waits for the feedback computed from it. With ``autonomy`` too, the autonomy gets its
+    own copy of each frame on the other tactile stream (:func:`other_stream`, it reads that one), and
+    every message it reads is handed over one at a time, each after the autonomy has finished with the
+    previous one; a frame group reaches the autonomy before the haptics service, whose contact for it
+    follows (the order a live system has on an idle machine). So both services see exactly the same
+    sequence of inputs on every run.
+    """
+
     def __init__(self, session, source: Source, match, speed: float, lockstep: Results | None,
-                 ack_timeout_s: float, sensors: list[str] | None = None):
+                 ack_timeout_s: float, autonomy: bool = False):
         self.session = session
         self.source = source
         self.match = match
         self.speed = speed
         self.results = lockstep
+        self.autonomy = autonomy and lockstep is not None
         self.ack_timeout_s = ack_timeout_s
         self.pubs: dict[str, object] = {}
         self.published = 0
+        self.to_autonomy = 0
         self.groups: list[dict[str, int]] = []
         self.unacked = 0
+        self._group: list[Item] = []
         self._t0_log: int | None = None
         self._t0_wall = 0.0
         self.stop = threading.Event()
         source.want = match
+        robot = source.robot
+        self.autonomy_keys = {keys.robot_state(robot), keys.autonomy_enable(robot)}
+        self._robot_key = keys.robot_state(robot)
+        self._robot_seen: tuple | None = None
+        self.robot_skipped = 0
 
     def _pub(self, key: str):
         pub = self.pubs.get(key)
@@ -244,51 +325,83 @@ class Replayer:
         if delay > 0:
             self.stop.wait(delay)
 
-    def _put(self, item: Item) -> None:
-        self._pub(item.key).put(item.msg.encode())
+    def _put(self, key: str, msg: Message) -> None:
+        self._pub(key).put(msg.encode())
         self.published += 1
 
-    def _ack(self, group: dict[str, int]) -> None:
-        """Lockstep: wait until the haptics feedback computed from this frame group has arrived."""
-        if not group:
-            return
-        stamps = dict(group)
-        self.groups.append(stamps)
-        group.clear()
-        if self.results is not None and not self.results.wait(
-                lambda: any(covers(f, stamps) for f in self.results.feedback[-50:]), self.ack_timeout_s):
+    def _wait(self, pred) -> None:
+        if not self.results.wait(pred, self.ack_timeout_s):
             self.unacked += 1
+
+    def _autonomy_ack(self) -> None:
+        """Wait until the autonomy has finished with everything it was sent (and every contact)."""
+        with self.results.lock:
+            n = self.to_autonomy + self.results.contacts
+        self._wait(lambda: self.results.autonomy_done(n))
+
+    def _to_autonomy(self, key: str, msg: Message) -> None:
+        self._put(key, msg)
+        self.to_autonomy += 1
+        self._autonomy_ack()
+
+    def _finish_group(self) -> None:
+        """The haptics service gets the group; the next one waits for its feedback (and, with the
+        autonomy, until the autonomy has taken the contacts computed from it)."""
+        if not self._group:
+            return
+        stamps = {it.msg.sensor_id: it.msg.header.stamp_ns for it in self._group}
+        for it in self._group:
+            self._put(it.key, it.msg)
+        self._group.clear()
+        self.groups.append(stamps)
+        if self.results is None:
+            return
+        self._wait(lambda: any(covers(f, stamps) for f in self.results.feedback[-50:]))
+        if self.autonomy:
+            self._autonomy_ack()
 
     def _request(self, item: Item) -> None:
         """A calibration request: published, then (lockstep) waited for until the calibration runs."""
         before = len(self.results.calibration) if self.results is not None else 0
-        self._put(item)
-        if self.results is not None and isinstance(item.msg, CalibrationRequest):
-            if not self.results.wait(lambda: any(c.state == "calibrating" for c in self.results.calibration[before:]),
-                                     self.ack_timeout_s):
-                self.unacked += 1
+        self._put(item.key, item.msg)
+        if self.results is not None:
+            self._wait(lambda: any(c.state == "calibrating" for c in self.results.calibration[before:]))
 
     def run(self) -> None:
-        # Everything goes out in file order (the order the recorder received it); a frame group is one
-        # frame per sensor, and the next group starts only once the current one is answered.
-        group: dict[str, int] = {}
         for item in self.source.items:
             if self.stop.is_set():
                 break
             if not self.match(item.key):
                 continue
             self._due(item.log_ns)
-            if isinstance(item.msg, TactileFrame):
-                if item.msg.sensor_id in group:
-                    self._ack(group)
-                self._put(item)
-                group[item.msg.sensor_id] = item.msg.header.stamp_ns
-            elif isinstance(item.msg, CalibrationRequest):
-                self._ack(group)
+            msg = item.msg
+            if isinstance(msg, TactileFrame):
+                if self.results is None:
+                    self._put(item.key, msg)  # plain replay: as it was
+                    continue
+                if any(g.msg.sensor_id == msg.sensor_id for g in self._group):
+                    self._finish_group()
+                if self.autonomy:
+                    self._to_autonomy(*other_stream(self.source.robot, msg))
+                self._group.append(item)
+            elif isinstance(msg, CalibrationRequest):
+                self._finish_group()
                 self._request(item)
+            elif self.autonomy and item.key == self._robot_key:
+                # The autonomy acts on these fields of the robot state only (and on its age, which a
+                # lockstep replay does not judge): a state that repeats them changes nothing, and is
+                # not handed over (one acknowledged message less).
+                seen = (msg.autonomy_allowed, msg.grasp_id, msg.gripper_width_m, msg.gripper_speed_mps)
+                if seen == self._robot_seen:
+                    self.robot_skipped += 1
+                    continue
+                self._robot_seen = seen
+                self._to_autonomy(item.key, msg)
+            elif self.autonomy and item.key in self.autonomy_keys:
+                self._to_autonomy(item.key, msg)
             else:
-                self._put(item)
-        self._ack(group)
+                self._put(item.key, msg)
+        self._finish_group()
 
     def close(self) -> None:
         for pub in self.pubs.values():
@@ -360,33 +473,45 @@ def run_services(args, source: Source, services: list[str]) -> dict:
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {"T2H_ZENOH__CONNECT": json.dumps([endpoint]), "T2H_ROBOT": source.robot}
     logs = Path(args.logs or tempfile.mkdtemp(prefix="t2h-replay-"))
+    speed = args.speed
+    if speed not in (0.0, 1.0):  # the services' clock runs at the replay's pace
+        env.update({"T2H_CLOCK__SPEED": repr(float(speed)), "T2H_CLOCK__EPOCH_NS": str(time.time_ns())})
     group = ProcessGroup(logs, env)
     session = results = replayer = None
     try:
         group.start("router", ["router", "--set", f'router.listen=["{endpoint}"]'])
+        hcfg = source.configs.get("haptics", {}).get("haptics", {})
+        frames_jpeg = hcfg.get("input") == "jpeg"  # the recorded stream the haptics service read
+        sensors = list(hcfg.get("sensors") or ["left", "right"])
         for svc in services:
             sets = service_overrides(svc, source.configs.get(svc, {}))
             if svc == "haptics" and not source.has_calibration_request:
                 sets.append("haptics.calibrate_on_start=true")  # nothing in the recording asks for it
+            if svc == "autonomy":  # its own copy of the frames, on the other stream (see Replayer)
+                sets += ["autonomy.input=" + ("raw" if frames_jpeg else "jpeg"), *AUTONOMY_ACK]
             sets += NOT_REAL_TIME[svc]
-            sets += [o for o in args.overrides if o.split(".")[0] in (svc, "health_rate_hz", "log_level")]
+            sets += [o for o in args.overrides if o.split("=")[0].split(".")[0] in (svc, "log_level")]
             group.start(svc, [svc, *sum((["--set", s] for s in sets), [])])
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
-        results = Results(session, source.robot)
+        results = Results(session, source.robot, sensors)
+        inputs = sorted({k for s in services for k in SERVICE_INPUTS[s]})
+        replayer = Replayer(session, source, matcher(source.robot, inputs), speed, results, args.ack_timeout / (speed or 1.0),
+                            autonomy="autonomy" in services)
+        r = source.robot
+        watched = [(keys.tactile_jpeg if frames_jpeg else keys.tactile_frame)(r, s) for s in sensors]
+        if "autonomy" in services:
+            watched += [(keys.tactile_frame if frames_jpeg else keys.tactile_jpeg)(r, s) for s in sensors]
+            watched.append(keys.robot_state(r))
         deadline = time.monotonic() + 60
-        alive = keys.alive_service(source.robot, "*")
-        while True:  # every service is up (its liveliness token) before the first frame goes out
-            up = {str(r.ok.key_expr).split("/")[-2] for r in session.liveliness().get(alive, timeout=2) if r.ok}
-            if set(services) <= up:
-                break
+        while not all(replayer._pub(k).matching_status.matching for k in watched):
+            # every service subscribed (Zenoh's matching status) before the first message goes out
             dead = group.dead()
             if dead or time.monotonic() > deadline:
                 why = f"{dead[0].name} exited:\n{dead[0].tail()}" if dead else "services did not start within 60 s"
                 raise RuntimeError(why)
-            time.sleep(0.2)
-        time.sleep(0.5)  # their subscriptions reach the router (matching is not visible from here)
-        inputs = sorted({k for s in services for k in SERVICE_INPUTS[s]})
-        replayer = Replayer(session, source, matcher(source.robot, inputs), args.speed, results, args.ack_timeout)
+            time.sleep(0.1)
+        if "autonomy" in services:  # its counters start from what it has taken before the replay (nothing)
+            results.wait(lambda: results.autonomy_taken and results.autonomy_state_ns, 10)
         t0 = time.monotonic()
         replayer.run()
         time.sleep(0.5)  # the last answers arrive
@@ -416,8 +541,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("source", help="an MCAP file of `t2h record`, or an old recording folder (index.csv + PNGs)")
     p.add_argument("--keys", help="comma-separated key patterns below t2h/<robot>/ to republish "
                    f"(default {','.join(DEFAULT_KEYS)})")
-    p.add_argument("--speed", type=float, default=1.0, help="timing factor (2 = twice as fast); 0 = as fast as "
-                   "the consumers allow")
+    p.add_argument("--speed", type=float, default=None, help="timing factor (2 = twice as fast); 0 = as fast as "
+                   f"the consumers allow. With --services also the services' clock (default {SERVICES_SPEED}), else 1")
     p.add_argument("--robot", help="robot id of an old folder (default: its recording.json, else panda)")
     p.add_argument("--services", help="run the recording through fresh services: haptics or haptics,autonomy")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -432,6 +557,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--logs", help="folder for the children's logs (default: a temporary one)")
     p.add_argument("--connect", help="router endpoint to publish to without --services (default tcp/127.0.0.1:7447)")
     args = p.parse_args(argv)
+    if args.speed is None:
+        args.speed = SERVICES_SPEED if args.services else 1.0
+    if args.speed < 0 or args.speed > 100:
+        p.error("--speed must be in [0, 100]")
     try:
         source = open_source(args.source, args.robot)
     except (OSError, ValueError) as exc:

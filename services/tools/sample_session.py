@@ -40,7 +40,9 @@ GENTLE_AMPLITUDE = 0.655  # the vibration at which a gentle grasp of the grape s
 LIFT_MPS = 0.015
 #: what the live services run with; the replay takes the same from the file's metadata
 HAPTICS = ["haptics.input=jpeg", "haptics.k_noise=30"]
-AUTONOMY = ["autonomy.input=jpeg"]
+#: the tightening timeout (a real-time rule) off, so the outcome does not hinge on timing the lockstep
+#: replay does not keep: the autonomy re-references when the gripper shows the tightening, or never
+AUTONOMY = ["autonomy.input=jpeg", "autonomy.tighten_timeout_ms=600000"]
 
 
 class Latest:
