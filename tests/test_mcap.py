@@ -85,6 +85,8 @@ def test_stream_counts_losses_by_sequence_and_the_longest_gap():
     for t_ms, seq in [(0, 0), (10, 1), (20, 2), (50, 5), (60, 6), (70, 0)]:  # 3, 4 lost; 0 = publisher restarted
         s.add(t_ms * 1_000_000, 10, seq)
     assert (s.messages, s.lost, s.gap_ns, s.bytes) == (6, 2, 30_000_000, 60)
+    s.dropped = 1  # one of the two missing arrived but the recorder's queue was full
+    assert (s.gaps, s.lost) == (2, 1)
     assert s.rate_hz == pytest.approx(5 / 0.07)
     t = Tally()
     t.add("t2h/panda/a", 0, 5, 0)

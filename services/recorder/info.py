@@ -24,6 +24,9 @@ def tally_of(path: str | os.PathLike) -> tuple[Tally, mcapfile.Scan]:
         # JSON and image channels both carry the header's seq as the MCAP sequence; liveliness has none
         seq = None if rec.schema_name == "t2h.Liveliness" else rec.sequence
         tally.add(rec.key, rec.log_time, len(rec.data), seq)
+    summary = mcapfile.metadata_json(res.metadata.get("summary", {})).get("streams", {})
+    for key, s in tally.streams.items():  # what the recorder itself dropped is not "lost before arrival"
+        s.dropped = int(summary.get(key, {}).get("dropped", 0))
     return tally, res
 
 

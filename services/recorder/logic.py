@@ -14,8 +14,10 @@ SEQ_MOD = 2**32
 
 @dataclass
 class Stream:
-    """One key's statistics. ``lost``: messages missing by sequence number (sent, never received);
-    ``gap_ns``: the longest time between two consecutive messages (log time)."""
+    """One key's statistics. ``gaps``: messages missing from the written ones by sequence number;
+    ``dropped``: received but not written (the recorder's queue was full), so ``lost`` = gaps - dropped
+    are the ones that never arrived; ``gap_ns``: the longest time between two consecutive messages
+    (log time)."""
 
     key: str
     messages: int = 0
@@ -23,7 +25,7 @@ class Stream:
     first_ns: int | None = None
     last_ns: int | None = None
     gap_ns: int = 0
-    lost: int = 0
+    gaps: int = 0
     dropped: int = 0
     decode_errors: int = 0
     _last_seq: int | None = None
@@ -42,8 +44,12 @@ class Stream:
                 step = (seq - self._last_seq) % SEQ_MOD
                 # a step back or a huge jump is a restarted publisher (seq from 0 again), not a loss
                 if 1 < step < SEQ_MOD // 2:
-                    self.lost += step - 1
+                    self.gaps += step - 1
             self._last_seq = seq
+
+    @property
+    def lost(self) -> int:
+        return max(0, self.gaps - self.dropped)
 
     @property
     def span_s(self) -> float:

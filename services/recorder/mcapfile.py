@@ -187,7 +187,15 @@ def scan(path: str | os.PathLike, result: Scan | None = None, topics: set[str] |
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
-    """The metadata records (a full read; the recorder writes them at the start and at the end)."""
+    """The metadata records: from the summary's index of a finalised file, else by a full read (the
+    recorder writes them at the start and at the end)."""
+    try:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except (McapError, struct.error, ValueError, EOFError, OSError):
+        pass
     res = Scan()
     for _ in scan(path, res, topics=set()):
         pass
