@@ -22,7 +22,7 @@ class RecordConfig(Frozen):
                                    "can lose at most [wall s]")
     queue_mb: int = Field(256, ge=8, le=8192, description="bound of the receive queue; beyond it samples are dropped "
                           "and counted [MiB]")
-    stop_drain_s: float = Field(3.0, ge=0, le=600, description="on SIGINT/SIGTERM, write what is still queued for at "
+    stop_drain_s: float = Field(1.0, ge=0, le=600, description="on SIGINT/SIGTERM, write what is still queued for at "
                                 "most this long, then finalise (the rest is counted as dropped) [wall s]")
     progress_interval_s: float = Field(1.0, gt=0, description="progress line period on stderr [wall s]")
     services_config: str = Field("", description="TOML file the services were started with (their effective "
