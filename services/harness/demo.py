@@ -267,7 +267,8 @@ def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grap
     lat_ms: list[float] = []
     health: dict[str, Health] = {}
     with Experiment(cfg, progress) as exp:
-        exp.group.start("record", ["record", str(out / "session.mcap"), "--set", "record.overwrite=true"])
+        if speed <= 1.0:  # the session as MCAP (docs/recording.md); a faster clock would outrun the recorder
+            exp.group.start("record", ["record", str(out / "session.mcap"), "--set", "record.overwrite=true"])
         clock = Clock(speed, exp.epoch_ns)
 
         def on_feedback(sample):
