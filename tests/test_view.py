@@ -3,7 +3,8 @@ package, no Foxglove code) speaks the Foxglove WebSocket protocol (subprotocol
 ``foxglove.sdk.v1``) to a running view of a simulated system (router, sim sensor, haptics),
 subscribes to the left tactile image channel and the feedback channel, and decodes what arrives: the
 images are the frames published on Zenoh (same stamp, same pixels) and the feedback messages are the
-ones on Zenoh (same header, same values). The view binds to loopback and offers no client publish."""
+ones on Zenoh (same header, same values); the variation images arrive once (and only once) a client
+asks for them. The view binds to loopback and offers no client publish."""
 from __future__ import annotations
 
 import asyncio
@@ -71,13 +72,21 @@ def test_a_plain_websocket_client_sees_what_zenoh_carries(tmp_path):
     try:
         procs += [Proc(["sensor", "--set", "sensor.default.driver=sim", "--set", "sensor.default.fps=30"], env,
                        tmp_path / "sensor.log"),
-                  Proc(["haptics"], env, tmp_path / "haptics.log"),
+                  Proc(["haptics", "--set", "haptics.calibrate_on_start=true"], env, tmp_path / "haptics.log"),
                   Proc(["view", "--set", f"view.port={port}"], env, tmp_path / "view.log")]
         wait_until(lambda: "Foxglove WebSocket server on ws://127.0.0.1" in procs[-1].output(), timeout=60,
                    what="the view's server")
         wait_until(lambda: feedback.count() > 0 and frames.count() > 0, timeout=60, what="frames and feedback")
         img_topic, fb_topic = "/" + keys.tactile_frame("panda", "left"), "/" + keys.haptic_feedback("panda")
-        chans, got = asyncio.run(watch(port, [img_topic, fb_topic], want=5))
+        var_topic = "/" + keys.tactile_variation("panda", "left")
+        wait_until(lambda: any(m.state == "active" for m in feedback.msgs()), timeout=60, what="calibrated")
+        assert "variation images" not in procs[-1].output()  # nobody looked yet: not even subscribed on Zenoh
+        chans, got = asyncio.run(watch(port, [img_topic, fb_topic, var_topic], want=3))
+        assert f"variation images {var_topic[1:]}: subscribed" in procs[-1].output()
+        for _, payload in got[var_topic]:  # Algorithm 1's binary image, computed on request
+            var = protowire.read_raw_image(payload)
+            assert (var["encoding"], var["frame_id"], len(var["data"])) == ("mono8", "left", var["width"] * var["height"])
+            assert set(var["data"]) <= {0, 255}
         assert chans[img_topic]["schemaName"] == "foxglove.RawImage" and chans[img_topic]["encoding"] == "protobuf"
         assert chans[fb_topic]["schemaName"] == "t2h.HapticFeedback" and chans[fb_topic]["encoding"] == "json"
         assert json.loads(chans[fb_topic]["schema"])["properties"]["amplitude"]
