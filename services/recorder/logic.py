@@ -134,8 +134,8 @@ def progress_line(tally: Tally, elapsed_s: float, file_bytes: int, prefix: str, 
 
 
 def table(tally: Tally, prefix: str) -> list[str]:
-    """One line per stream: key, messages, rate, longest gap, lost, dropped, bytes."""
-    rows = [("stream", "msgs", "rate Hz", "max gap ms", "lost", "dropped", "size")]
+    """One line per stream: key, messages, rate, longest gap, lost, dropped, bytes (before compression)."""
+    rows = [("stream", "msgs", "rate Hz", "max gap ms", "lost", "dropped", "data")]
     for k, s in sorted(tally.streams.items()):
         rows.append((short_key(k, prefix), str(s.messages), f"{s.rate_hz:.1f}", f"{s.gap_ns / 1e6:.0f}",
                      str(s.lost), str(s.dropped), human_bytes(s.bytes)))
