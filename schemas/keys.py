@@ -247,11 +247,21 @@ def spec_of(robot: str, key: str) -> KeySpec | None:
     if not key.startswith(prefix):
         return None
     rest = key[len(prefix):]
-    for spec in KEY_TABLE:
-        rx = "^" + re.sub(r"\\\{(\w+)\\\}", "[a-z0-9_]{1,64}", re.escape(spec.template)) + "$"
-        if re.match(rx, rest):
+    for rx, spec in _spec_patterns():
+        if rx.match(rest):
             return spec
     return None
+
+
+_PATTERNS: list[tuple[re.Pattern, KeySpec]] = []
+
+
+def _spec_patterns() -> list[tuple[re.Pattern, KeySpec]]:
+    if not _PATTERNS:
+        for spec in KEY_TABLE:
+            rx = re.sub(r"\\\{(\w+)\\\}", "[a-z0-9_]{1,64}", re.escape(spec.template))
+            _PATTERNS.append((re.compile(f"^{rx}$"), spec))
+    return _PATTERNS
 
 
 def alive(robot: str, service: str, instance: str) -> str:

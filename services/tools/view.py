@@ -36,6 +36,8 @@ from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.config import Frozen, ServiceSettings
 from t2h.services.runtime.service import Service
 
+IMAGE_KEYS = (keys.TACTILE_FRAME, keys.TACTILE_JPEG, keys.TACTILE_VARIATION)
+
 
 class ViewConfig(Frozen):
     host: str = Field("127.0.0.1", description="address the WebSocket server binds to (loopback by default)")
@@ -103,7 +105,7 @@ class ViewService(Service):
         key = str(sample.key_expr)
         item = (sample.payload.to_bytes(), self.clock.now_ns())
         with self._lock:
-            if "/tactile/" in key and not key.endswith("/contact"):
+            if keys.spec_of(self.robot, key) in IMAGE_KEYS:
                 self._images[key] = item  # a view wants the newest image, never a backlog
             else:
                 self._queue.append((key, *item))
