@@ -200,3 +200,17 @@ def test_record_a_live_sensor_stop_with_sigint_and_inspect(tmp_path):
     assert "summary" in meta and json.loads(meta["t2h"]["versions"])["mcap"]
     r = subprocess.run(T2H + ["inspect", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "finalised" in r.stdout and "tactile/left/frame" in r.stdout, r.stdout + r.stderr
+
+
+def test_every_key_of_the_table_is_recognised_and_patterns_are_checked():
+    import re
+
+    for spec in keys.KEY_TABLE:
+        ids = {n: "left" for n in re.findall(r"\{(\w+)\}", spec.template)}
+        assert keys.spec_of("panda", spec.key("panda", **ids)) is spec
+    assert keys.spec_of("panda", "t2h/panda/nothing/here") is None
+    assert keys.spec_of("panda", keys.robot_state("other")) is None
+    assert keys.below("panda", "tactile/**") == keys.robot_prefix("panda") + "tactile/**"
+    for bad in ("", "/", "Tactile/**", "tactile/$*", "a//b"):
+        with pytest.raises(ValueError):
+            keys.below("panda", bad)

@@ -10,11 +10,13 @@ name them to replay them.
 ``--services haptics[,autonomy]`` runs the recording through fresh services: a private router on a
 free loopback port, the services started as children with the configuration recorded in the file
 (``config/<section>`` metadata; ``--set haptics.alpha=500`` on top), and only their inputs replayed:
-the tactile frames, the calibration and autonomy requests and the robot state. The replay then goes
-in lockstep: each group of frames (one per sensor) waits for the haptics feedback computed from it
-(``--ack-timeout``), and a calibration request for the calibration to start, so no frame is dropped
-and the order of requests and frames is the recorded one. It collects, per frame group, the feedback
-f, p and state, and every slip event, into ``--out`` (JSON), and:
+the tactile frames, the calibration and autonomy requests and the robot state, in lockstep
+(:class:`Replayer`): each frame group (one frame per sensor) waits for the haptics feedback computed
+from it, a calibration request for the calibration to start, and every message the autonomy reads
+for the autonomy to have finished with it, so every run hands both services exactly the same
+sequence of inputs. A lockstep replay has no real-time meaning, so the services' stale limits and
+timeouts are lifted (:data:`NOT_REAL_TIME`). It collects, per frame group, the feedback f, p and
+state, and every slip event, into ``--out`` (JSON), and:
 
 - ``--compare [OTHER.json]`` plots this run's f against the recording's own f (or another run's) in
   one figure;
