@@ -214,3 +214,23 @@ def test_every_key_of_the_table_is_recognised_and_patterns_are_checked():
     for bad in ("", "/", "Tactile/**", "tactile/$*", "a//b"):
         with pytest.raises(ValueError):
             keys.below("panda", bad)
+
+
+def test_the_layout_names_only_channels_that_recordings_and_the_view_have():
+    layout = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    topics = set()
+    for panel, cfg in layout["configById"].items():
+        if "imageMode" in cfg:
+            topics.add(cfg["imageMode"]["imageTopic"])
+        for p in cfg.get("paths", []):
+            topics.add(p["value"].split(".")[0])
+        if "topicPath" in cfg:
+            topics.add(cfg["topicPath"])
+    assert len(topics) >= 12
+    for t in topics:
+        assert keys.spec_of("panda", channels.key_of(t)) is not None, t
+
+    def panels(node):
+        return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
+
+    assert sorted(panels(layout["layout"])) == sorted(layout["configById"])
