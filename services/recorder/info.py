@@ -32,6 +32,14 @@ def tally_of(path: str | os.PathLike) -> tuple[Tally, mcapfile.Scan]:
 
 def report(path: str | os.PathLike, as_json: bool = False, out=sys.stdout) -> int:
     try:
+        return _report(path, as_json, out)
+    except BrokenPipeError:  # `t2h record --info FILE | head`
+        sys.stderr.close()
+        return 0
+
+
+def _report(path: str | os.PathLike, as_json: bool, out) -> int:
+    try:
         tally, res = tally_of(path)
     except OSError as exc:
         print(f"t2h record --info: {exc}", file=sys.stderr)

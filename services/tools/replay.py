@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import threading
@@ -543,8 +544,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("source", help="an MCAP file of `t2h record`, or an old recording folder (index.csv + PNGs)")
     p.add_argument("--keys", help="comma-separated key patterns below t2h/<robot>/ to republish "
                    f"(default {','.join(DEFAULT_KEYS)})")
-    p.add_argument("--speed", type=float, default=None, help="timing factor (2 = twice as fast); 0 = as fast as "
-                   f"the consumers allow. With --services also the services' clock (default {SERVICES_SPEED}), else 1")
+    p.add_argument("--speed", type=float, default=None, help="timing factor (2 = twice as fast; default 1); 0 = as "
+                   "fast as the consumers allow. With --services: default 0 (lockstep only); another value also "
+                   "runs the services' clock at that speed")
     p.add_argument("--robot", help="robot id of an old folder (default: its recording.json, else panda)")
     p.add_argument("--services", help="run the recording through fresh services: haptics or haptics,autonomy")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -557,7 +559,8 @@ def main(argv: list[str] | None = None) -> int:
                    "are exactly EXPECTED's")
     p.add_argument("--write-expected", metavar="EXPECTED.json", help="write this run as the expectation of --check")
     p.add_argument("--logs", help="folder for the children's logs (default: a temporary one)")
-    p.add_argument("--connect", help="router endpoint to publish to without --services (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", help="router endpoint to publish to without --services (default: zenoh.connect "
+                   "of $T2H_CONFIG / T2H_ZENOH__CONNECT, else tcp/127.0.0.1:7447)")
     args = p.parse_args(argv)
     if args.speed is None:
         args.speed = SERVICES_SPEED if args.services else 1.0
@@ -607,7 +610,11 @@ def main(argv: list[str] | None = None) -> int:
             return 1 if problems else 0
         return 0
     match = matcher(source.robot, [k.strip() for k in args.keys.split(",")] if args.keys else DEFAULT_KEYS)
-    conf = ZenohConfig(mode="client", connect=[args.connect] if args.connect else ["tcp/127.0.0.1:7447"])
+    from t2h.services.runtime.config import ServiceSettings, load_settings
+
+    conf = load_settings(ServiceSettings, os.environ.get("T2H_CONFIG")).zenoh
+    if args.connect:
+        conf = conf.model_copy(update={"connect": [args.connect]})
     session = open_session(conf)
     replayer = Replayer(session, source, match, args.speed, None, args.ack_timeout)
     import signal
