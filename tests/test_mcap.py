@@ -234,3 +234,29 @@ def test_the_layout_names_only_channels_that_recordings_and_the_view_have():
         return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
 
     assert sorted(panels(layout["layout"])) == sorted(layout["configById"])
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(120)
+def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {"T2H_ZENOH__CONNECT": json.dumps([endpoint])}
+    procs = [Proc(["router", "--set", f'router.listen=["{endpoint}"]'], env, tmp_path / "router.log"),
+             Proc(["sensor", "--set", "sensor.default.driver=sim", "--set", "sensor.default.fps=10"], env,
+                  tmp_path / "sensor.log")]
+    out = tmp_path / "killed.mcap"
+    rec = Proc(["record", str(out), "--set", "record.chunk_max_age_s=0.5", "--set", "record.progress_interval_s=0.5"],
+               env, tmp_path / "record.log")
+    try:
+        wait_until(lambda: any(float(line.split()[1]) >= 2.0 for line in rec.output().splitlines()
+                               if line.startswith("record ") and "msgs" in line), timeout=60, what="2 s recorded")
+        assert rec.stop(signal.SIGKILL) == -signal.SIGKILL
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    res = mcapfile.Scan()
+    frames = [r for r in mcapfile.scan(out, res) if r.key == keys.tactile_frame("panda", "left")]
+    assert not res.finalised and frames, res  # no summary, but the closed chunks are there
+    assert all(f.decode().sensor_id == "left" for f in frames)
+    r = subprocess.run(T2H + ["record", "--info", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "NOT finalised" in r.stdout, r.stdout + r.stderr
