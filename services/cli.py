@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("t2h.services.tools.calibrate", "ask the haptics service to calibrate and wait for it"),
     "health": ("t2h.services.tools.health", "which services are alive, and their health messages"),
     "record": ("t2h.services.tools.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    "certs": ("t2h.services.tools.certs", "make the lab CA, each site's certificate and the passwords (mTLS, ACL)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),
     "bench": ("t2h.bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),

@@ -4,9 +4,11 @@ from __future__ import annotations
 import time
 
 import pytest
+import zenoh
 
 from t2h.services.runtime.config import ZenohConfig, load_settings
 from t2h.services.runtime.service import open_session
+from t2h.services.tools.router import RouterConfig, router_config
 
 from .util import free_port
 
@@ -16,7 +18,7 @@ def router():
     """A Zenoh router listening on 127.0.0.1:<free port>; yields its endpoint string."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    session = open_session(ZenohConfig(mode="router", listen=[endpoint], connect=[]))
+    session = zenoh.open(router_config(RouterConfig(listen=[endpoint])))
     try:
         yield endpoint
     finally:

@@ -22,9 +22,9 @@ def test_defaults_are_the_papers_parameters():
 
 def test_precedence_file_env_set(tmp_path):
     f = tmp_path / "t2h.toml"
-    f.write_text('robot = "fr3"\n[zenoh]\nmode = "peer"\n[haptics]\nalpha = 10\nc = 3\n[sensor.default]\nfps = 30\n')
+    f.write_text('robot = "fr3"\n[zenoh]\nmode = "client"\n[haptics]\nalpha = 10\nc = 3\n[sensor.default]\nfps = 30\n')
     s = load_settings(HapticsSettings, f, env={})
-    assert (s.robot, s.zenoh.mode, s.haptics.alpha, s.haptics.c) == ("fr3", "peer", 10.0, 3)
+    assert (s.robot, s.zenoh.mode, s.haptics.alpha, s.haptics.c) == ("fr3", "client", 10.0, 3)
     s = load_settings(HapticsSettings, f, env={"T2H_HAPTICS__ALPHA": "20", "T2H_SENSOR__DEFAULT__FPS": "15"})
     assert s.haptics.alpha == 20.0
     s = load_settings(HapticsSettings, f, ["haptics.alpha=30", 'zenoh.connect=["tcp/10.0.0.2:7447"]'],

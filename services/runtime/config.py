@@ -50,19 +50,46 @@ class Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-class ZenohConfig(Frozen):
-    """How the process joins the Zenoh network."""
+#: ``zenoh.options`` paths a service may not set: they would make it a peer or a listener, whose
+#: direct links bypass the router's access control (the router has its own ``[router]`` table).
+_CLIENT_ONLY_PATHS = ("mode", "listen", "scouting/multicast/autoconnect", "scouting/gossip/autoconnect",
+                      "transport/auth/usrpwd/password")
 
-    mode: Literal["peer", "client", "router"] = Field(
-        "client", description="Zenoh mode; services are clients of a router by default")
+
+class ZenohConfig(Frozen):
+    """How a service joins the Zenoh network: always as a client of its site's router."""
+
+    mode: Literal["client"] = Field(
+        "client", description="always 'client': peer links would bypass the router's access control "
+                              "(the router's own endpoints are in [router])")
     connect: list[str] = Field(
         default_factory=lambda: ["tcp/127.0.0.1:7447"],
         description="endpoints to connect to, e.g. tcp/10.0.0.2:7447 (the router)")
-    listen: list[str] = Field(default_factory=list, description="endpoints to listen on (routers, peers)")
-    multicast: bool = Field(False, description="multicast scouting; off unless asked for")
-    config_file: str | None = Field(None, description="a zenoh JSON5 config file applied first (TLS, auth, ACL)")
+    multicast: bool = Field(False, description="multicast scouting for a router; off unless asked for")
+    config_file: str | None = Field(None, description="a zenoh JSON5 config file applied first (TLS to a remote router)")
+    user: str | None = Field(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
+                             description="user name for the router's user/password authentication")
+    password_file: str | None = Field(
+        None, description="file holding that user's password (kept out of the settings, which health and "
+                          "--print-config show)")
     options: dict[str, str] = Field(
         default_factory=dict, description="raw zenoh settings, path -> JSON5 value, applied last")
+
+    @pydantic.field_validator("options")
+    @classmethod
+    def _client_only(cls, v: dict[str, str]) -> dict[str, str]:
+        for path in v:
+            p = path.strip("/")
+            if any(p == bad or p.startswith(bad + "/") for bad in _CLIENT_ONLY_PATHS):
+                raise ValueError(f"zenoh.options[{path!r}] is not allowed: services are clients of a router "
+                                 "(no peer mode, no listeners) and read a password only from zenoh.password_file")
+        return v
+
+    @pydantic.model_validator(mode="after")
+    def _user_and_password(self):
+        if (self.user is None) != (self.password_file is None):
+            raise ValueError("zenoh.user and zenoh.password_file go together")
+        return self
 
 
 class ClockConfig(Frozen):

@@ -38,19 +38,44 @@ M = TypeVar("M", bound=Message)
 log = logging.getLogger("t2h")
 
 
+#: A password file longer than this is not a password file (bounded read).
+MAX_PASSWORD_BYTES = 1024
+
+
+def read_password(path: str) -> str:
+    """The password in ``path`` (one line; surrounding whitespace dropped). Raises ValueError."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_PASSWORD_BYTES + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read the password file {path}: {exc.strerror}") from None
+    text = raw.decode("utf-8", errors="strict").strip() if len(raw) <= MAX_PASSWORD_BYTES else ""
+    if not text or "\n" in text:
+        raise ValueError(f"password file {path}: expected one non-empty line of at most {MAX_PASSWORD_BYTES} bytes")
+    return text
+
+
+def apply_credentials(conf: zenoh.Config, user: str | None, password_file: str | None) -> None:
+    """User/password authentication towards the router (``transport/auth/usrpwd``)."""
+    if user is not None and password_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(read_password(password_file)))
+
+
 def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
-    """Translate our Zenoh settings into a ``zenoh.Config``."""
+    """Translate a service's Zenoh settings into a ``zenoh.Config``: always a client of a router."""
     conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(zc.mode))
+    # Set after the file, so that no file can make a service a peer or a listener (whose direct
+    # links would bypass the router's access control).
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("listen/endpoints", "[]")
     if zc.connect:
         conf.insert_json5("connect/endpoints", json.dumps(zc.connect))
-    if zc.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(zc.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast))
-    if zc.mode == "client":
-        # Wait for the router instead of failing: services may start before it.
-        conf.insert_json5("connect/timeout_ms", "-1")
-        conf.insert_json5("connect/exit_on_failure", "false")
+    # Wait for the router instead of failing: services may start before it.
+    conf.insert_json5("connect/timeout_ms", "-1")
+    conf.insert_json5("connect/exit_on_failure", "false")
+    apply_credentials(conf, zc.user, zc.password_file)
     for path, value in zc.options.items():
         conf.insert_json5(path, value)
     return conf
