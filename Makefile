@@ -8,11 +8,14 @@ PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO_STAMP := $(VENV)/.t2h-demo
 TEST_STAMP := $(VENV)/.t2h-test
 
-.PHONY: demo test lint bench venv clean docs
+.PHONY: demo test lint bench venv clean docs toxiproxy
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
-# may load headless; openssl for the WAN test's certificates.
-TEST_DEBS := libegl1 libgl1 openssl
+# may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests.
+TEST_DEBS := libegl1 libgl1 openssl iproute2
+# Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
+# fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
+TOXIPROXY := github.com/Shopify/toxiproxy/v2/cmd/server@v2.11.0
 
 $(BIN)/python:
 	@echo "[setup] creating $(VENV) (Python: $$($(PYTHON) --version 2>&1))"
@@ -44,7 +47,15 @@ demo: $(DEMO_STAMP)
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check .
 
-test: lint
+toxiproxy:
+	@bin="$$(go env GOPATH 2>/dev/null)/bin/server"; \
+	if ! "$$bin" -version 2>/dev/null | grep -q toxiproxy; then \
+	  if command -v go >/dev/null; then echo "[setup] installing Toxiproxy v2.11.0 (go install $(TOXIPROXY))"; \
+	    go install $(TOXIPROXY); \
+	  else echo "warning: Go is missing: tests/test_sites.py needs Toxiproxy (go install $(TOXIPROXY))"; fi; \
+	fi
+
+test: lint toxiproxy
 	$(BIN)/python -m pytest
 
 bench: $(DEMO_STAMP)

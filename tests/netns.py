@@ -58,7 +58,11 @@ def toxiproxy_server() -> str | None:
     if not gopath and shutil.which("go"):
         gopath = subprocess.run(["go", "env", "GOPATH"], capture_output=True, text=True, timeout=30).stdout.strip()
     candidate = Path(gopath or Path.home() / "go") / "bin" / "server"
-    return str(candidate) if os.access(candidate, os.X_OK) else None
+    if not os.access(candidate, os.X_OK):
+        return None
+    # `server` is a generic name: make sure this one is Toxiproxy's
+    r = subprocess.run([str(candidate), "-version"], capture_output=True, text=True, timeout=10)
+    return str(candidate) if "toxiproxy" in (r.stdout + r.stderr) else None
 
 
 class NetLab:
@@ -323,5 +327,11 @@ class Probe:
             except (BrokenPipeError, OSError):
                 pass
         self.lab.stop(self.p, timeout=10)
+        self._t.join(5)  # the reader ends at the pipe's end
+        for f in (self.p.stdout, self.p.stdin):
+            try:
+                f.close()
+            except OSError:
+                pass
         if self._err is not subprocess.DEVNULL:
             self._err.close()

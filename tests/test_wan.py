@@ -1,11 +1,13 @@
-"""Remote teleoperation over a WAN, rehearsed on loopback.
+"""Remote teleoperation over a WAN, rehearsed on loopback with ``t2h wan-proxy`` (no root needed).
 
-Two sites, each with its own ``t2h router``; the routers are linked with mutual TLS using
-deploy/zenoh-wan.json5 (certificates made here with openssl) through ``t2h wan-proxy`` adding a
-one-way delay with jitter. The robot site runs the commander (kinematic); the operator site plays
-the Quest bridge (controller state out) and watches the robot state. Checked: commands cross the
-link and move the arm; robot state comes back one delay later; cutting the link stops the arm by
-the commander's watchdog; the routers reconnect when the link is restored.
+Two sites, each with its own ``t2h router`` configured by deploy/zenoh-robot.json5 and
+deploy/zenoh-operator.json5 (mutual TLS, user/password, access control; certificates and
+passwords from ``t2h certs``), linked through ``t2h wan-proxy`` adding a one-way delay with jitter.
+The robot site runs the commander (kinematic); the operator site plays the Quest bridge
+(controller state out) and watches the robot state. Checked: commands cross the link and move the
+arm; robot state comes back one delay later; cutting the link stops the arm by the commander's
+watchdog; the routers reconnect when the link is restored. tests/test_sites.py does the same
+across real network namespaces through Toxiproxy, with every service of both sites.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from t2h.schemas import keys
 from t2h.schemas.messages import ControllerState, Header, RobotState
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.service import open_session
+from t2h.services.tools import certs
 from t2h.services.tools.wanproxy import WanProxy
 
 from .util import ROOT, Collector, Proc, free_port, wait_until
@@ -31,16 +34,16 @@ DELAY_MS, JITTER_MS = 40.0, 10.0
 WATCHDOG_MS = 300
 
 
-def make_certs(d: Path) -> None:
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True, timeout=60)
-
-    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
-    run("req", "-x509", *ec, "-days", "2", "-subj", "/CN=t2h-test-ca", "-keyout", "ca-key.pem", "-out", "ca.pem")
-    run("req", *ec, "-subj", "/CN=t2h-router", "-keyout", "router-key.pem", "-out", "router.csr")
-    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth,clientAuth\n")
-    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial",
-        "-days", "2", "-out", "router.pem", "-extfile", "ext.cnf")
+def site_configs(tmp: Path) -> tuple[Path, Path, Path]:
+    """Certificates and passwords from ``t2h certs``, and the two deploy/ router files pointing at them."""
+    d = tmp / "certs"
+    certs.make_all(d, ["localhost", "127.0.0.1"])
+    out = []
+    for site in ("robot", "operator"):
+        f = tmp / f"zenoh-{site}.json5"
+        f.write_text((ROOT / "deploy" / f"zenoh-{site}.json5").read_text().replace("/etc/t2h/certs", str(d)))
+        out.append(f)
+    return d, out[0], out[1]
 
 
 class Operator:
@@ -68,29 +71,30 @@ class Operator:
 
 
 def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
-    certs = tmp_path / "certs"
-    certs.mkdir()
-    make_certs(certs)
-    wan_cfg = tmp_path / "zenoh-wan.json5"
-    wan_cfg.write_text((ROOT / "deploy" / "zenoh-wan.json5").read_text().replace("/etc/t2h/certs", str(certs)))
+    d, robot_cfg, op_cfg = site_configs(tmp_path)
     robot_tcp, robot_tls, op_tcp = free_port(), free_port(), free_port()
     procs: list[Proc] = []
     sessions = []
     proxy = op = None
+    robot_env = {"T2H_ZENOH__USER": "robot", "T2H_ZENOH__PASSWORD_FILE": str(d / "robot.password")}
     try:
         procs.append(Proc(["router", "--set", f'router.listen=["tcp/127.0.0.1:{robot_tcp}","tls/127.0.0.1:{robot_tls}"]',
-                           "--set", f'router.config_file="{wan_cfg}"'], log_path=tmp_path / "robot-router.log"))
+                           "--set", f'router.config_file="{robot_cfg}"'], log_path=tmp_path / "robot-router.log"))
         proxy = WanProxy(("127.0.0.1", 0), ("127.0.0.1", robot_tls), DELAY_MS, JITTER_MS, seed=1).start()
         procs.append(Proc(["router", "--set", f'router.listen=["tcp/127.0.0.1:{op_tcp}"]',
                            "--set", f'router.connect=["tls/localhost:{proxy.address[1]}"]',
-                           "--set", f'router.config_file="{wan_cfg}"'], log_path=tmp_path / "operator-router.log"))
+                           "--set", f'router.config_file="{op_cfg}"', "--set", "router.user=operator",
+                           "--set", f'router.password_file="{d / "operator.password"}"'],
+                          log_path=tmp_path / "operator-router.log"))
         # Over a WAN the watchdog must exceed the worst one-way delay plus jitter (docs/deployment.md);
         # 300 ms also keeps a loaded CI machine's scheduling hiccups from tripping it.
         procs.append(Proc(["commander", "--set", f'zenoh.connect=["tcp/127.0.0.1:{robot_tcp}"]',
                            "--set", f"commander.safety.watchdog_timeout_ms={WATCHDOG_MS}"],
-                          log_path=tmp_path / "commander.log"))
-        robot_side = open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{robot_tcp}"]))
-        operator_side = open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{op_tcp}"]))
+                          env=robot_env, log_path=tmp_path / "commander.log"))
+        robot_side = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{robot_tcp}"], user="robot",
+                                              password_file=str(d / "robot.password")))
+        operator_side = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{op_tcp}"], user="operator",
+                                                 password_file=str(d / "operator.password")))
         sessions += [robot_side, operator_side]
         at_robot = Collector(robot_side, keys.robot_state("panda"), RobotState, clock=time.time_ns)
         at_operator = Collector(operator_side, keys.robot_state("panda"), RobotState, clock=time.time_ns)
