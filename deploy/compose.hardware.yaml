@@ -11,6 +11,7 @@ services:
       - /run/udev:/run/udev:ro      # udev properties: find each DIGIT by its serial number
       - /sys:/sys:ro
       - ./t2h.toml:/etc/t2h/t2h.toml:ro
+      - ./certs/robot.password:/etc/t2h/certs/robot.password:ro
   commander:
     build:
       args: {EXTRAS: franky}
@@ -19,7 +20,10 @@ services:
     network_mode: host
     environment:
       T2H_ROBOT: ${T2H_ROBOT:-panda}
+      # the router's plain port, published on the host's loopback only
       T2H_ZENOH__CONNECT: '["tcp/127.0.0.1:${ZENOH_PORT:-7447}"]'
+      T2H_ZENOH__USER: robot
+      T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/robot.password
       T2H_SERVICE: commander
     cap_add: [SYS_NICE]
     ulimits:
@@ -27,3 +31,4 @@ services:
       memlock: -1
     volumes:
       - ./t2h.toml:/etc/t2h/t2h.toml:ro
+      - ./certs/robot.password:/etc/t2h/certs/robot.password:ro

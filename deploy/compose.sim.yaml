@@ -13,7 +13,11 @@ services:
     environment:
       T2H_ROBOT: ${T2H_ROBOT:-panda}
       T2H_ZENOH__CONNECT: '["tcp/router:7447"]'
+      T2H_ZENOH__USER: robot
+      T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/robot.password
       T2H_SERVICE: world
+    volumes:
+      - ./certs/robot.password:/etc/t2h/certs/robot.password:ro
     healthcheck:
       test: ["CMD-SHELL", "t2h health $$T2H_SERVICE --timeout 2"]
       interval: 10s
