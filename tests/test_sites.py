@@ -180,7 +180,9 @@ def sites(tmp_path_factory):
         s.robot_probe = s.probe(lab.robot, "robot", f"tcp/127.0.0.1:{TCP_PORT}", user="robot",
                                 subs=[K_CTL, K_STATE, K_FB, K_CAL, K_AUT, f"t2h/{R}/ctl/**"])
         assert s.robot_probe.wait_state() == "connected", s.robot_probe.error
-        s.t2h(lab.robot, "sensor", ["sensor", "--set", "sensor.default.driver=sim"], user="robot")
+        # 30 fps (not 60): the same loop at half the CPU, on a 2-core machine running both sites
+        s.t2h(lab.robot, "sensor", ["sensor", "--set", "sensor.default.driver=sim", "--set", "sensor.default.fps=30"],
+              user="robot")
         s.t2h(lab.robot, "haptics", ["haptics", "--set", "haptics.calibrate_on_start=true"], user="robot")
         s.t2h(lab.robot, "autonomy", ["autonomy"], user="robot")
         s.t2h(lab.robot, "commander", ["commander", "--set", "commander.backend=kinematic",
@@ -297,8 +299,7 @@ def _window(site: Sites, secs: float) -> dict[str, list[float]]:
     t0 = time.time_ns()
     time.sleep(secs)
     time.sleep(0.3)  # the last messages of the window are still on the link
-    lat = _latencies(site, t0)
-    return {k: [v for v in vals] for k, vals in lat.items()}
+    return _latencies(site, t0)
 
 
 def test_teleoperation_under_latency(site):
@@ -323,9 +324,15 @@ def test_teleoperation_under_latency(site):
         assert statistics.median(lat[name]) <= LATENCY_MS + JITTER_MS + 20, (name, summary(lat[name]))
     # the arm kept moving the whole time (no watchdog stop under a 40 +- 10 ms link)
     st = site.states(time.time_ns() - int(4.3e9))
-    assert all(s.mode == "teleop" for _, s in st), {s.mode for _, s in st}
+    assert all(s.mode == "teleop" for _, s in st), ({s.mode for _, s in st}, _max_gap_ms(site, st[0][0]))
     assert abs(site.last_state().position_m[0] - x0) > SPEED * 3.0
     assert any(h.amplitude > 0.05 for h in site.vibration(time.monotonic() - 3.0))
+
+
+def _max_gap_ms(site: Sites, since_ns: int) -> float:
+    """Longest time between two controller states arriving at the robot site (what the watchdog sees)."""
+    t = [t for t, _ in site.controller_at_robot(since_ns)]
+    return round(max((b - a for a, b in zip(t, t[1:])), default=0) / 1e6, 1)
 
 
 def test_teleoperation_under_a_bandwidth_limit(site):
@@ -338,11 +345,11 @@ def test_teleoperation_under_a_bandwidth_limit(site):
     assert len(lat["cmd_link"]) > 0.8 * 72 * 4.0 and len(lat["fb_link"]) > 20 * 4.0
     for name in ("cmd_link", "fb_link", "cmd_e2e", "fb_e2e"):
         assert statistics.median(lat[name]) <= LATENCY_MS + JITTER_MS + 20, (name, summary(lat[name]))
-    assert all(s.mode == "teleop" for _, s in site.states(t0))
+    gaps = _max_gap_ms(site, t0)
+    assert all(s.mode == "teleop" for _, s in site.states(t0)), f"watchdog stop; longest gap between commands {gaps}"
     # raw tactile frames (230 KB each, 60 Hz) would need 200 times this link: the robot site's access
     # control never lets them out, so a subscriber at the operator site gets none
     assert site.op_probe.of(K_FRAME) == []
-    assert site.robot_probe is not None
 
 
 # ---- faults: a silently dead link, a reset ---------------------------------------------------------------
