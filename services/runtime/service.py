@@ -49,7 +49,10 @@ def read_password(path: str) -> str:
             raw = f.read(MAX_PASSWORD_BYTES + 1)
     except OSError as exc:
         raise ValueError(f"cannot read the password file {path}: {exc.strerror}") from None
-    text = raw.decode("utf-8", errors="strict").strip() if len(raw) <= MAX_PASSWORD_BYTES else ""
+    try:
+        text = raw.decode("utf-8").strip() if len(raw) <= MAX_PASSWORD_BYTES else ""
+    except UnicodeDecodeError:
+        text = ""
     if not text or "\n" in text:
         raise ValueError(f"password file {path}: expected one non-empty line of at most {MAX_PASSWORD_BYTES} bytes")
     return text
