@@ -14,6 +14,7 @@ measured numbers are written to out/test_sites_metrics.json.
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import time
@@ -52,6 +53,11 @@ LATENCY_MS, JITTER_MS = 40, 10
 BANDWIDTH_KBPS = 128     # toxiproxy's unit: KB/s, each direction (1 Mbit/s)
 TLS_PORT, TCP_PORT, QUEST_PORT, API_PORT = 7448, 7447, 10000, 8474
 PROXY = "robot_tls"
+#: The path under test (app, bridge, both routers, the proxy, the commander) runs ahead of the rest,
+#: as on its own machines: here both sites and the WAN share 2 cores with the sensor's rendering,
+#: the probes and other test suites, and a starved process would stall the stream with the link in
+#: perfect health (the commander also gets SYS_NICE and rtprio in compose.hardware.yaml).
+AHEAD = -10
 METRICS: dict[str, object] = {}
 SPEED = 0.03             # m/s along the robot's x axis
 
@@ -81,11 +87,13 @@ class Sites:
         self.direction = 1.0
 
     # ---- processes ---------------------------------------------------------------------------
-    def t2h(self, ns: str, name: str, args: list[str], user: str, connect: str = f"tcp/127.0.0.1:{TCP_PORT}"):
+    def t2h(self, ns: str, name: str, args: list[str], user: str, connect: str = f"tcp/127.0.0.1:{TCP_PORT}",
+            nice: int = 0):
         env = {"T2H_ZENOH__CONNECT": json.dumps([connect]), "T2H_ZENOH__USER": user,
                "T2H_ZENOH__PASSWORD_FILE": str(self.certs / f"{user}.password"), "T2H_CONFIG": ""}
-        p = self.lab.popen(ns, [sys.executable, "-m", "t2h", *args], log_path=self.tmp / f"{name}.log", cwd=ROOT,
-                           env=env)
+        prefix = ["nice", "-n", str(nice)] if nice else []
+        p = self.lab.popen(ns, [*prefix, sys.executable, "-m", "t2h", *args], log_path=self.tmp / f"{name}.log",
+                           cwd=ROOT, env=env)
         self.services[name] = p
         return p
 
@@ -168,7 +176,7 @@ def sites(tmp_path_factory):
         for site in ("robot", "operator"):
             text = (ROOT / "deploy" / f"zenoh-{site}.json5").read_text().replace("/etc/t2h/certs", str(s.certs))
             (tmp / f"zenoh-{site}.json5").write_text(text)
-        lab.popen(lab.wan, [toxiproxy_server(), "-host", "127.0.0.1", "-port", str(API_PORT)],
+        lab.popen(lab.wan, ["nice", "-n", str(AHEAD), toxiproxy_server(), "-host", "127.0.0.1", "-port", str(API_PORT)],
                   log_path=tmp / "toxiproxy.log", env={"LOG_LEVEL": "warn"})
         s.tox = Toxiproxy(lab, lab.wan, ("127.0.0.1", API_PORT))
         s.tox.wait_ready()
@@ -176,7 +184,7 @@ def sites(tmp_path_factory):
         # ---- robot site
         s.t2h(lab.robot, "robot-router", [
             "router", "--set", f'router.listen=["tcp/127.0.0.1:{TCP_PORT}","tls/{ROBOT_IP}:{TLS_PORT}"]',
-            "--set", f'router.config_file="{tmp / "zenoh-robot.json5"}"'], user="robot")
+            "--set", f'router.config_file="{tmp / "zenoh-robot.json5"}"'], user="robot", nice=AHEAD)
         s.robot_probe = s.probe(lab.robot, "robot", f"tcp/127.0.0.1:{TCP_PORT}", user="robot",
                                 subs=[K_CTL, K_STATE, K_FB, K_CAL, K_AUT, f"t2h/{R}/ctl/**"])
         assert s.robot_probe.wait_state() == "connected", s.robot_probe.error
@@ -186,19 +194,20 @@ def sites(tmp_path_factory):
         s.t2h(lab.robot, "haptics", ["haptics", "--set", "haptics.calibrate_on_start=true"], user="robot")
         s.t2h(lab.robot, "autonomy", ["autonomy"], user="robot")
         s.t2h(lab.robot, "commander", ["commander", "--set", "commander.backend=kinematic",
-                                       "--set", f"commander.safety.watchdog_timeout_ms={WATCHDOG_MS}"], user="robot")
+                                       "--set", f"commander.safety.watchdog_timeout_ms={WATCHDOG_MS}"], user="robot",
+              nice=AHEAD)
         # ---- operator site
         s.t2h(lab.op, "operator-router", [
             "router", "--set", f'router.listen=["tcp/127.0.0.1:{TCP_PORT}"]',
             "--set", f'router.connect=["tls/{WAN_OP_IP}:{TLS_PORT}"]',
             "--set", f'router.config_file="{tmp / "zenoh-operator.json5"}"',
             "--set", "router.user=operator", "--set", f'router.password_file="{s.certs / "operator.password"}"'],
-              user="operator")
+              user="operator", nice=AHEAD)
         s.op_probe = s.probe(lab.op, "operator", f"tcp/127.0.0.1:{TCP_PORT}", user="operator",
                              subs=[K_CTL, K_FB, K_FRAME])
         assert s.op_probe.wait_state() == "connected", s.op_probe.error
         s.t2h(lab.op, "quest-bridge", ["quest-bridge", "--set", 'quest_bridge.host="127.0.0.1"',
-                                       "--set", f"quest_bridge.port={QUEST_PORT}"], user="operator")
+                                       "--set", f"quest_bridge.port={QUEST_PORT}"], user="operator", nice=AHEAD)
         # the haptics service calibrates on the resting gels, then the press holds an object on them
         wait_until(lambda: any(decode(p, CalibrationStatus).state == "calibrated" for _, p in s.robot_probe.of(K_CAL)),
                    timeout=90, what="the haptics calibration at the robot site")
@@ -206,12 +215,15 @@ def sites(tmp_path_factory):
                                    "--set", "press.hold_s=3600"], user="robot")
 
         def connect_app() -> QuestClient:
-            return QuestClient("127.0.0.1", QUEST_PORT, hands=("right",)).connect()
+            # Linux: a thread's own nice value, inherited by the app's threads started here (not the test's)
+            os.setpriority(os.PRIO_PROCESS, 0, AHEAD)
+            app = QuestClient("127.0.0.1", QUEST_PORT, hands=("right",)).connect()
+            app.set_inputs("right", lower=False)
+            app.start_stream(72.0)
+            return app
 
         s.app = wait_until(lambda: _try(lambda: lab.call_in(lab.op, connect_app)), timeout=60,
                            what="the Quest bridge at the operator site")
-        s.drive(False)
-        s.app.start_stream(72.0)
         # the whole loop across the link: feel at the operator site, commands at the robot site
         wait_until(lambda: any(h.amplitude > 0.05 for h in s.vibration()), timeout=60,
                    what="vibration at the operator's controller (press at the robot site)")
