@@ -1,4 +1,4 @@
-"""``t2h world``: the simulated object between the fingers (issue 4, "The simulated world").
+"""``t2h world``: the simulated object between the fingers.
 
 Follows the commander's :class:`~schemas.messages.RobotState` (end-effector pose and twist,
 gripper width and speed), advances :class:`services.sim.physics.World` at ``rate_hz`` on the shared
