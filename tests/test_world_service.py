@@ -10,16 +10,15 @@ import pytest
 from t2h.schemas import keys
 from t2h.schemas.messages import Header, Health, ObjectState, RobotState, SimContact
 from t2h.services.sim import objects
+from t2h.services.sim.config import WorldSettings
 from t2h.services.sim.physics import GripModel, PhysicsParams
 from t2h.services.sim.scene import make_scene
-from t2h.services.sim.service import WorldService, WorldSettings
+from t2h.services.sim.service import WorldService
 
-from .util import Collector, Proc, wait_until
+from .util import Collector, Proc, wait_stamped, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 ROBOT = "panda"
-
-
 
 
 class FakeCommander:
@@ -93,11 +92,9 @@ def test_world_process_follows_the_robot_and_drives_the_sim_gels(router, zsessio
         g = GripModel(spec, PhysicsParams())
         with fake._lock:  # the fingers close onto it, to the width of a 0.35 N grip
             fake.width = spec.width_m - g.squeeze(0.35)
-        wait_until(lambda: obj.last().grip_force_n > 0.3, timeout=10, what="grip force")
-        time.sleep(0.2)
-        st = obj.last()
+        st = wait_until(lambda: (m := obj.last()).grip_force_n == pytest.approx(0.35, rel=1e-3) and m, timeout=10,
+                        what="a 0.35 N grip")
         assert st.held and not st.slipping and not st.damaged
-        assert st.grip_force_n == pytest.approx(0.35, rel=1e-3)
         for s in ("left", "right"):
             c = contact[s].last()
             assert c.sensor_id == s and c.radius_m == spec.radius_m and c.shape == spec.shape
@@ -139,31 +136,32 @@ def test_stale_robot_state_freezes_the_world(make_settings, zsession):
         fake.set(wspeed=-0.005)
         wait_until(lambda: obj.last() is not None and obj.last().grip_force_n > 1.0, timeout=10, what="grasp")
         fake.set(wspeed=0.0)
-        time.sleep(0.2)
+        wait_stamped(obj, 0.2, what="the grasp settled (0.2 s of world states)")
         held = obj.last()
         depth = contact.last().depth_m
         assert held.held and held.attached and depth > 0
         # The commander goes silent.
         fake.running.clear()
         wait_until(lambda: "robot_state:stale" in svc.flags, timeout=5, what="stale flag")
-        time.sleep(0.05)
-        t = time.monotonic()
-        steps = svc.steps
-        time.sleep(0.5)
-        frozen = obj.since(t)
+        # Everything the world stamps from now on comes from stale cycles: half a second of it, by
+        # the world's own stamps.
+        t_ns = time.time_ns()
+        steps = svc.stepper.steps
+        frozen = wait_stamped(obj, 0.5, since_ns=t_ns, what="0.5 s of world states while stale")
         assert len(frozen) >= 5, "the world keeps publishing while stale"
         assert all(m.position_m == held.position_m and m.held and not m.slipping and not m.dropped
                    and m.grip_force_n == held.grip_force_n and m.attached for m in frozen)
-        assert all(c.depth_m == depth for c in contact.since(t)), "contact held as it is"
-        assert svc.steps == steps and svc.stale_cycles > 0
+        frozen_contact = [c for c in contact.msgs() if c.header.stamp_ns >= t_ns]
+        assert frozen_contact and all(c.depth_m == depth for c in frozen_contact), "contact held as it is"
+        assert svc.stepper.steps == steps and svc.stepper.stale_cycles > 0
         assert "robot_state:stale" in svc.health_message().flags
         # The stream comes back (stopped again): the flag clears and the physics resumes without a jump.
         fake.set(vel=(0.0, 0.0, 0.0))
         fake.running.set()
         wait_until(lambda: not svc.flags, timeout=5, what="fresh again")
-        time.sleep(0.2)
+        wait_stamped(obj, 0.2, what="0.2 s of world states after the gap")
         st = obj.last()
-        assert st.held and not st.dropped and svc.steps > steps
+        assert st.held and not st.dropped and svc.stepper.steps > steps
         assert st.position_m[2] == pytest.approx(fake.pos[2], abs=0.002)
     finally:
         fake.close()
@@ -181,10 +179,10 @@ def test_acceleration_is_estimated_from_twist_changes(make_settings, zsession):
             pub.put(RobotState(header=Header(seq=i, stamp_ns=t0 + dt_ms * 1_000_000, source="c"), backend="kinematic",
                                position_m=(0.4, 0.0, 0.4), linear_mps=(0.0, 0.0, vz), gripper_width_m=0.08).encode())
             if i == 1:
-                wait_until(lambda: svc._accel[2] > 0, timeout=5, what="acceleration")
-                assert svc._accel[2] == pytest.approx(10.0, rel=1e-3)  # 0.1 m/s in 10 ms
+                wait_until(lambda: svc.stepper.accel[2] > 0, timeout=5, what="acceleration")
+                assert svc.stepper.accel[2] == pytest.approx(10.0, rel=1e-3)  # 0.1 m/s in 10 ms
             time.sleep(0.05)
-        wait_until(lambda: svc._accel == (0.0, 0.0, 0.0), timeout=5, what="constant twist: no acceleration")
+        wait_until(lambda: svc.stepper.accel == (0.0, 0.0, 0.0), timeout=5, what="constant twist: no acceleration")
     finally:
         pub.undeclare()
         svc.stop()

@@ -174,3 +174,31 @@ def speed_of(samples: list[RobotState], attr: str, index: int | None = None) -> 
         va, vb = va[index], vb[index]
     dt = (b.header.stamp_ns - a.header.stamp_ns) / 1e9
     return (vb - va) / dt
+
+
+# ---- harness and world tests: windows on message stamps, the commander's view of the operator ----------
+def stamped_window(watch: Collector, since_ns: int, span_s: float) -> list | None:
+    """The messages stamped at or after ``since_ns`` once they cover ``span_s`` seconds of their own
+    stamps (None before): a window measured on the publisher's clock, not on a sleep of the test's."""
+    msgs = [m for m in watch.msgs() if m.header.stamp_ns >= since_ns]
+    if msgs and msgs[-1].header.stamp_ns - msgs[0].header.stamp_ns >= span_s * 1e9:
+        return msgs
+    return None
+
+
+def wait_stamped(watch: Collector, span_s: float, since_ns: int | None = None, timeout: float = 10.0,
+                 what: str = "a window of messages") -> list:
+    """Wait until ``watch`` holds ``span_s`` seconds of messages (by stamp) from ``since_ns`` (default:
+    now, on the wall clock: the stamps of a speed-1 service)."""
+    t0 = time.time_ns() if since_ns is None else since_ns
+    return wait_until(lambda: stamped_window(watch, t0, span_s), timeout=timeout, what=what)
+
+
+def commander_has_stream(robot: Collector[RobotState], timeout: float = 15.0) -> RobotState:
+    """Wait until the commander's robot state shows it receives the operator's controller stream.
+
+    A button the commander first sees held does nothing until it has been seen released (and B is
+    edge-triggered): a press sent before the commander has the stream can be lost. While the test's
+    operator sends nothing pressed, a reported command age means a release has been seen."""
+    return wait_until(lambda: (s := robot.last()) is not None and s.last_command_age_ms is not None and s,
+                      timeout=timeout, what="the commander receiving the operator's stream")
