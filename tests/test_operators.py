@@ -1,4 +1,4 @@
-"""The simulated operators' behaviour (services.sim.operators), as pure logic on a toy world.
+"""The simulated operators' behaviour (t2h.services.harness.sim_operator.logic), as pure logic on a toy world.
 
 The toy world here is deliberately crude (a point TCP that follows the deadman twist, a gripper
 closing at 5 mm/s, a vibration that grows with the squeeze, an object that comes along when the
@@ -11,12 +11,16 @@ import math
 import numpy as np
 import pytest
 
-from t2h.services.harness.sim_operator.service import (
+from t2h.services.harness.sim_operator.logic import (
+    PHASE_RULES,
+    PHASES,
     PROFILES,
     Controls,
+    DeadmanRearm,
     Observation,
     OperatorBrain,
     TaskPlan,
+    TcpHistory,
     get_profile,
 )
 from t2h.services.sim import objects
@@ -266,8 +270,6 @@ def test_object_and_hand_are_compared_at_the_same_instant():
     # compared naively that is a 6 mm "slide"; compared at the object's stamp it is none.
     import collections
 
-    from t2h.services.harness.sim_operator.service import SimOperatorService
-
     class Lagged(ToyWorld):
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
@@ -284,9 +286,113 @@ def test_object_and_hand_are_compared_at_the_same_instant():
     w.run(brain)
     assert brain.result == "placed" and brain.regrips == 0, brain.summary()
 
-    holder = type("H", (), {})()
-    holder._tcp_hist = collections.deque([(0, (0.0, 0.0, 0.0)), (10, (1.0, 2.0, 0.0)), (20, (1.0, 2.0, 4.0))])
-    at = SimOperatorService._tcp_at
-    assert at(holder, 5) == (0.5, 1.0, 0.0)
-    assert at(holder, 15) == (1.0, 2.0, 2.0)
-    assert at(holder, -1) == (0.0, 0.0, 0.0) and at(holder, 99) == (1.0, 2.0, 4.0)
+    hist = TcpHistory()
+    assert hist.at(5) is None
+    for stamp, pos in ((0, (0.0, 0.0, 0.0)), (10, (1.0, 2.0, 0.0)), (10, (9.0, 9.0, 9.0)), (20, (1.0, 2.0, 4.0))):
+        hist.add(stamp, pos)  # the repeated stamp 10 is ignored
+    assert hist.at(5) == (0.5, 1.0, 0.0)
+    assert hist.at(15) == (1.0, 2.0, 2.0)
+    assert hist.at(-1) == (0.0, 0.0, 0.0) and hist.at(99) == (1.0, 2.0, 4.0)
+
+
+def test_every_phase_has_one_handler_in_the_dispatch_table():
+    assert set(PHASE_RULES) == set(PHASES) and len(PHASES) == len(set(PHASES))
+    for phase, rule in PHASE_RULES.items():
+        name = rule.handler.__name__
+        assert name == f"_on_{phase}" or (phase in ("done", "failed") and name == "_on_finished"), (phase, name)
+        assert getattr(OperatorBrain, name) is rule.handler
+    # the deadman is held from the first motion on; only the terminal phases and the start let go
+    assert {p for p, r in PHASE_RULES.items() if not r.deadman} == {"wait", "calibrate", "done", "failed"}
+    assert {p for p, r in PHASE_RULES.items() if r.holding} == {"detach", "lift", "carry", "lower"}
+    # every handler answers a full observation (a phase set by hand, as after any transition)
+    for phase in PHASES:
+        brain = OperatorBrain(get_profile("experienced"), "plum", seed=0)
+        w = ToyWorld("plum")
+        for _ in range(40):  # past the reaction delay: the world is in view
+            brain.step(w.observe(), DT)
+            w.t += DT
+        brain.phase, brain.phase_t = phase, w.t - 5.0
+        c = brain.step(w.observe(), DT)
+        assert isinstance(c, Controls)
+        assert c.button_a == PHASE_RULES[phase].deadman or c == Controls(), (phase, c)
+
+
+#: Event logs (phase, simulated s) of three seeded runs on the toy world: the behaviour as pinned when
+#: the brain's phase if-chain became one handler per phase. A change here is a change of behaviour.
+PINNED_RUNS = {
+    ("plum", "experienced", 0, (), None): [
+        ("calibrate", 0.267), ("approach", 3.033), ("descend", 8.2), ("close", 9.783), ("settle", 12.917),
+        ("lift", 13.533), ("carry", 15.683), ("lower", 23.533), ("release", 25.15), ("retreat", 27.667),
+        ("done", 28.717)],
+    ("grape", "experienced", 2, (("need_mm", 0.5), ("detach_mm", 5.0)), None): [
+        ("calibrate", 0.267), ("approach", 3.033), ("descend", 14.383), ("close", 16.25), ("settle", 19.033),
+        ("detach", 19.283), ("close", 19.883), ("settle", 20.383), ("detach", 20.517), ("lift", 21.217),
+        ("carry", 22.767), ("lower", 30.683), ("release", 32.85), ("retreat", 35.3), ("done", 36.533)],
+    ("lime", "novice_1", 4, (("need_mm", 0.5),), "carry"): [
+        ("calibrate", 0.4), ("approach", 3.167), ("descend", 10.967), ("close", 13.567), ("settle", 21.967),
+        ("lift", 23.433), ("carry", 27.15), ("recover", 27.567), ("approach", 29.067), ("descend", 30.367),
+        ("close", 33.05), ("settle", 40.483), ("lift", 41.95), ("carry", 44.45), ("lower", 55.233),
+        ("release", 57.85), ("retreat", 60.45), ("done", 61.683)],
+}
+
+
+@pytest.mark.parametrize("run", list(PINNED_RUNS), ids=lambda r: f"{r[0]}-{r[1]}-{r[2]}")
+def test_same_seed_same_controls_as_pinned(run):
+    name, profile, seed, world_kw, drop_in = run
+    w = ToyWorld(name, **dict(world_kw))
+    brain = OperatorBrain(get_profile(profile), name, seed=seed)
+    controls, dropped = [], False
+    while not brain.finished and w.t < 200:
+        if drop_in is not None and brain.phase == drop_in and not dropped:
+            dropped = True  # it falls out of the fingers
+            w.width = w.spec.width_m + 0.003
+            w.held, w.offset = False, None
+            w.obj[2] = w.scene.rest_z(w.spec, w.obj[0], w.obj[1])
+        c = brain.step(w.observe(), DT)
+        controls.append(c)
+        w.apply(c, DT)
+    assert [(e.what, e.t) for e in brain.events] == PINNED_RUNS[run]
+    # and the controls themselves repeat exactly with the same seed
+    again = OperatorBrain(get_profile(profile), name, seed=seed)
+    w2 = ToyWorld(name, **dict(world_kw))
+    dropped = False
+    for c in controls:
+        if drop_in is not None and again.phase == drop_in and not dropped:
+            dropped = True
+            w2.width = w2.spec.width_m + 0.003
+            w2.held, w2.offset = False, None
+            w2.obj[2] = w2.scene.rest_z(w2.spec, w2.obj[0], w2.obj[1])
+        c2 = again.step(w2.observe(), DT)
+        assert c2 == c
+        w2.apply(c2, DT)
+
+
+def test_b_waits_until_the_robot_receives_the_controller():
+    # Until the robot state shows the commander has this controller's stream, a press would be lost
+    # (it ignores a button first seen held): the operator waits, hands off, then presses B.
+    brain = OperatorBrain(get_profile("experienced"), "plum", seed=0)
+    w = ToyWorld("plum")
+    sent = []
+    for k in range(300):
+        obs = w.observe()
+        obs = Observation(**{**obs.__dict__, "controls_seen": w.t >= 2.0})
+        sent.append((w.t, brain.step(obs, DT)))
+        w.t += DT
+    first_b = next(t for t, c in sent if c.button_b)
+    assert all(c == Controls() for t, c in sent if t < first_b)
+    # perceived a reaction time later; the step that sees it enters "calibrate", the next one presses
+    assert 2.0 + brain.traits.reaction_s <= first_b <= 2.0 + brain.traits.reaction_s + 3 * DT
+
+
+def test_an_unanswered_deadman_is_let_go_briefly_and_pressed_again():
+    r = DeadmanRearm()
+    held = Controls(button_a=True, linear_mps=(0.0, 0.0, 0.01))
+    out = [(k * DT, r.filter(held, k * DT, "teleop" if k * DT < 1.0 else "watchdog")) for k in range(150)]
+    let_go = [t for t, c in out if c == Controls()]
+    assert let_go, "never let go"
+    assert let_go[0] == pytest.approx(1.0 + DeadmanRearm.UNANSWERED_S, abs=2 * DT)
+    # one short release, then pressed again; again after another unanswered half second
+    first = [t for t in let_go if t < let_go[0] + 0.3]
+    assert first[-1] - first[0] == pytest.approx(DeadmanRearm.RELEASE_S, abs=2 * DT)
+    assert all(c == held for t, c in out if t < 1.0 + DeadmanRearm.UNANSWERED_S - DT)
+    assert r.filter(held, 10.0, "teleop") == held and r.filter(held, 10.1, None) == held
