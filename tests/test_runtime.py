@@ -1,4 +1,4 @@
-"""The service runtime as a process: waiting for a router, start order, signals while waiting."""
+"""The service runtime as a process: waiting for a router, start order, signals while waiting; the launcher."""
 from __future__ import annotations
 
 import signal
@@ -6,12 +6,12 @@ import signal
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.codec import decode
 from t2h.schemas.messages import Health
 from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.launcher import ProcessGroup
 from t2h.services.runtime.service import open_session
 
-from .util import Proc, free_port, wait_until
+from .util import Collector, Proc, free_port, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -38,11 +38,8 @@ def test_service_started_before_its_router_connects_when_the_router_comes(tmp_pa
         wait_until(lambda: "waiting for a Zenoh router" in svc.output(), timeout=30, what="the waiting message")
         router = Proc(["router", "--set", f'router.listen=["{endpoint}"]'], log_path=tmp_path / "router.log")
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
-        got: list[Health] = []
-        sub = session.declare_subscriber(keys.health("panda", "haptics", "haptics"),
-                                         lambda s: got.append(decode(s.payload.to_bytes(), Health)))
-        wait_until(lambda: got, timeout=60, what="health from the late-connected service")
-        sub.undeclare()
+        with Collector(session, keys.health("panda", "haptics", "haptics"), Health) as got:
+            wait_until(lambda: got.last(), timeout=60, what="health from the late-connected service")
         assert "connected after" in svc.output()
     finally:
         if session is not None:
@@ -50,3 +47,23 @@ def test_service_started_before_its_router_connects_when_the_router_comes(tmp_pa
         assert svc.stop() == 0, svc.output()
         if router is not None:
             assert router.stop() == 0
+
+
+def test_process_group_stops_a_named_subset_and_reports_exit_codes(tmp_path):
+    """What the experiment does per run: stop its own children by name (by PID), keep the others."""
+    group = ProcessGroup(tmp_path / "logs")
+    try:
+        names = ["keep", "run_a", "run_b"]
+        for n in names:
+            group.start(n, ["router", "--set", f'router.listen=["tcp/127.0.0.1:{free_port()}"]'])
+        wait_until(lambda: all("listening" in (tmp_path / "logs" / f"{n}.log").read_text().lower() or
+                               group.get(n).returncode is not None for n in names), timeout=60, what="routers up")
+        codes = group.stop(["run_b", "run_a"], timeout_s=10.0)
+        assert codes == {"run_b": 0, "run_a": 0}  # newest first, clean SIGTERM exits
+        assert group.get("run_a") is None and group.get("run_b") is None
+        keep = group.get("keep")
+        assert keep is not None and keep.alive() and keep.returncode is None
+        assert group.stop(["nobody"]) == {}
+    finally:
+        rest = group.stop()
+    assert rest == {"keep": 0} and group.children == []
