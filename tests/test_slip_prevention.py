@@ -19,6 +19,7 @@ import pytest
 
 from t2h.schemas import keys
 from t2h.schemas.messages import (
+    AutonomyState,
     CalibrationStatus,
     ControllerState,
     GraspTighten,
@@ -34,7 +35,7 @@ from t2h.services.runtime.service import open_session
 from t2h.services.sim import objects
 from t2h.services.sim.scene import make_scene
 
-from .util import Collector, Proc, free_port, wait_until
+from .util import Collector, Proc, commander_has_stream, free_port, wait_stamped, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(280)]
 ROBOT = "panda"
@@ -64,6 +65,10 @@ def drive(op, robot, done, timeout: float, what: str, **controls) -> None:
         time.sleep(0.01)
 
 
+def hold(robot: Collector, sim_s: float, what: str) -> None:
+    """Let ``sim_s`` seconds of the commander's own stamps pass (not a sleep of the test's: on a loaded
+    machine the services may get less time than the test)."""
+    wait_stamped(robot, sim_s, since_ns=robot.last().header.stamp_ns, timeout=30 + 10 * sim_s, what=what)
 
 
 class Operator:
@@ -147,6 +152,7 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
         "slip": Collector(zsession, keys.slip_event(ROBOT), SlipEvent),
         "tighten": Collector(zsession, keys.grasp_tighten(ROBOT), GraspTighten),
         "cmd_health": Collector(zsession, keys.health(ROBOT, "commander", "commander"), Health),
+        "autonomy": Collector(zsession, keys.autonomy_state(ROBOT), AutonomyState, keep=100),
     }
     op = Operator(zsession, rate_hz=60.0 * speed)  # 60 Hz of simulated time
     try:
@@ -156,9 +162,14 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
         wait_until(lambda: fb.last() is not None and not fb.last().stale_sensors and robot.last() is not None
                    and obj.last() is not None, timeout=120, what="every service up (feedback, robot, world)")
         assert not obj.last().held, "the gripper starts open around the grape"
-        # B with nothing touching: calibrate the tactile references and noise thresholds.
+        # B with nothing touching: calibrate the tactile references and noise thresholds. The commander
+        # ignores a button it first sees held (B is edge-triggered), so press only once its state shows
+        # it has our stream (all released so far), and hold B until the haptics service answers: a
+        # fixed-length pulse can fall into a stall of the publisher's thread and never be sent.
+        commander_has_stream(robot)
         op.set(button_b=True)
-        time.sleep(0.15 / speed)
+        wait_until(lambda: any(m.calibration_id >= 1 for m in cols["cal"].msgs()), timeout=20,
+                   what=f"a calibration started by B (commander health: {cols['cmd_health'].last()})")
         op.set()
         wait_until(lambda: any(m.state == "calibrated" for m in cols["cal"].msgs()), timeout=20, what="calibrated")
         # Close gently until the vibration says "held", then let go of the trigger. If the grip came
@@ -176,10 +187,13 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
             drive(op, robot, lambda: robot.last().gripper_width_m >= start.width_m - 0.0005, 30, "opened",
                   grip_trigger=1.0)
             op.set()
-            time.sleep(0.5 / speed)
+            hold(robot, 0.5, "a pause before the next grasp")
         assert GENTLE_WINDOW_N[0] <= out.grip_at_release_n <= GENTLE_WINDOW_N[1], \
             f"no gentle grasp in {MAX_ATTEMPTS} attempts (last {out.grip_at_release_n:.2f} N)"
-        time.sleep(0.8 / speed)  # the grasp settles (the autonomy takes its references)
+        hold(robot, 0.8, "the grasp settling")
+        if pa:  # the autonomy has taken its references for this grasp before the lift
+            wait_until(lambda: (a := cols["autonomy"].last()) is not None and a.state == "monitoring", timeout=20,
+                       what=f"the autonomy monitoring the grasp (last: {cols['autonomy'].last()})")
         assert obj.last().held and obj.last().attached, obj.last()
         out.grip_before_lift_n = obj.last().grip_force_n
         t_lift = len(cols["obj"].items)
@@ -188,9 +202,9 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
         drive(op, robot, lambda: robot.last().position_m[2] >= z0 + LIFT_M, 5 * LIFT_M / LIFT_MPS / speed + 15,
               "lifted", button_a=True, linear_mps=(0.0, 0.0, LIFT_MPS))
         op.set(button_a=True)
-        time.sleep(1.0 / speed)
+        hold(robot, 1.0, "holding still after the lift")
         op.set()
-        time.sleep(0.3 / speed)
+        hold(robot, 0.3, "after letting go of the deadman")
         out.final = obj.last()
         out.lift_objects = [m for _, m in cols["obj"].items[t_lift:]]
         h = cols["cmd_health"].last()

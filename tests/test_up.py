@@ -10,12 +10,11 @@ import time
 import pytest
 
 from t2h.schemas import keys
-from t2h.schemas.codec import decode
 from t2h.schemas.messages import HapticFeedback, Health, RobotState
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.service import open_session
 
-from .util import ROOT, free_port, wait_until
+from .util import ROOT, Collector, commander_has_stream, free_port, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -45,34 +44,31 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
         assert f":{qport}" in (tmp_path / "up.out").read_text()  # where to point the app
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         services: set[str] = set()
-        feedback: list[HapticFeedback] = []
-        robot: list[RobotState] = []
-        subs = [
-            session.declare_subscriber(keys.health_all("panda"),
-                                       lambda s: services.add(decode(s.payload.to_bytes(), Health).service)),
-            session.declare_subscriber(keys.haptic_feedback("panda"),
-                                       lambda s: feedback.append(decode(s.payload.to_bytes(), HapticFeedback))),
-            session.declare_subscriber(keys.robot_state("panda"),
-                                       lambda s: robot.append(decode(s.payload.to_bytes(), RobotState))),
-        ]
+        health = Collector(session, keys.health_all("panda"), Health, keep=1,
+                           on_message=lambda h, _t: services.add(h.service))
+        feedback = Collector(session, keys.haptic_feedback("panda"), HapticFeedback)
+        robot = Collector(session, keys.robot_state("panda"), RobotState)
+        cols = [health, feedback, robot]
         expected = {"sensor", "haptics", "autonomy", "commander", "quest_bridge", "world"}
         wait_until(lambda: expected <= services, timeout=40, what=f"health from {expected} (got {services})")
         # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
-        wait_until(lambda: feedback and feedback[-1].state == "active", timeout=30, what="calibrated feedback")
-        assert feedback[-1].amplitude == 0.0
-        wait_until(lambda: robot and robot[-1].backend == "kinematic", what="kinematic robot state")
+        wait_until(lambda: (m := feedback.last()) and m.state == "active", timeout=30, what="calibrated feedback")
+        assert feedback.last().amplitude == 0.0
+        wait_until(lambda: (m := robot.last()) and m.backend == "kinematic", what="kinematic robot state")
         # the grasp scene: the gripper starts open around the plum, a few mm wider than it
         from t2h.services.sim import objects
         from t2h.services.sim.scene import make_scene
         start = make_scene("grasp").gripper_start(objects.get("plum"))
-        assert robot[-1].gripper_width_m == pytest.approx(start.width_m, abs=1e-4)
-        assert robot[-1].position_m == pytest.approx(start.position_m, abs=1e-4)
+        assert robot.last().gripper_width_m == pytest.approx(start.width_m, abs=1e-4)
+        assert robot.last().position_m == pytest.approx(start.position_m, abs=1e-4)
         assert start.width_m > objects.get("plum").width_m
         # a Quest app connects, holds the index trigger and feels the plum within seconds
         from .quest_client import QuestClient
         with QuestClient("127.0.0.1", qport) as app:  # connects (handshake checked)
             app.start_stream(72.0)
-            time.sleep(0.5)  # triggers released first (the mapping requires it at start)
+            # Triggers released first (the mapping requires it at start): press only once the
+            # commander shows it receives the app's stream, which so far is all released.
+            commander_has_stream(robot)
             app.set_inputs("right", index=1.0)
             t_close = time.monotonic()
             wait_until(lambda: [h for h in app.haptics("right") if h.amplitude > 0.2], timeout=30,
@@ -81,8 +77,8 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
             app.set_inputs("right", index=0.0)
             app.stop_stream()
         assert felt_after < 15  # 6 mm of travel at 5 mm/s, plus the squeeze
-        for s in subs:
-            s.undeclare()
+        for c in cols:
+            c.close()
         p.send_signal(signal.SIGINT)
         assert p.wait(30) == 0
         out = (tmp_path / "up.out").read_text()
