@@ -17,7 +17,11 @@ import sys
 
 import pytest
 
-from t2h.services.harness.experiment import PAPER_TABLE, RunResult, aggregate, build_protocol, format_table
+from t2h.schemas import keys
+from t2h.schemas.messages import ControllerState, HapticFeedback, Header, ObjectState, RobotState, SlipEvent
+from t2h.services.harness.experiment.protocol import PAPER_TABLE, ROBOT, build_protocol
+from t2h.services.harness.experiment.recorder import STALL_S, Recorder, RunResult
+from t2h.services.harness.experiment.report import aggregate, format_table
 
 from .util import ROOT
 
@@ -57,6 +61,75 @@ def test_aggregation_gives_mean_and_sample_std_and_the_papers_numbers():
     text = format_table(rows)
     assert "SIMULATION" in text and "NOT the paper's measurements" in text
     assert "21.0 ± 1.4 (2/3)" in text and "27.7 ± 4.3" in text
+
+
+class FakeSession:
+    """Stands in for a Zenoh session: keeps each subscriber's callback so the test can feed samples."""
+
+    class Sample:
+        def __init__(self, key: str, payload: bytes):
+            self.key_expr = key
+            self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+
+    def __init__(self):
+        self.subs: dict[str, object] = {}
+
+    def declare_subscriber(self, key, callback):
+        self.subs[key] = callback
+        return type("S", (), {"undeclare": lambda _self: None})()
+
+    def put(self, key: str, msg) -> None:
+        self.subs[key](self.Sample(key, msg.encode()))
+
+
+def h(seq: int, t_s: float) -> Header:
+    return Header(seq=seq, stamp_ns=int(t_s * 1e9), source="test")
+
+
+def test_recorder_measures_on_message_stamps():
+    """Duration, minimum opening while held, slips, drops and stalls, all from the stamps of the messages."""
+    s = FakeSession()
+    rec = Recorder(s)
+    ctl, robot = keys.controller_state(ROBOT, "right"), keys.robot_state(ROBOT)
+    obj, slip, fb = keys.sim_object(ROBOT), keys.slip_event(ROBOT), keys.haptic_feedback(ROBOT)
+
+    def state(seq, t, width):
+        s.put(robot, RobotState(header=h(seq, t), backend="kinematic", position_m=(0.4, 0.0, 0.1),
+                                gripper_width_m=width))
+
+    def thing(seq, t, **kw):
+        s.put(obj, ObjectState(header=h(seq, t), object_id="plum", position_m=(0.4, 0.0, 0.1), **kw))
+
+    state(0, 0.5, 0.07)  # before start(): not recorded
+    rec.reset(keep_trace=True)
+    rec.start()
+    s.put(ctl, ControllerState(header=h(0, 10.0), hand="right", app="t"))
+    s.put(ctl, ControllerState(header=h(1, 10.5), hand="right", app="t", button_a=True))  # the task starts
+    state(1, 10.6, 0.05)
+    thing(1, 10.6, held=True)
+    state(2, 10.7, 0.045)
+    state(3, 10.7 + STALL_S + 0.2, 0.044)  # the machine stalled the commander
+    thing(2, 12.0, held=True, slipping=True)
+    s.put(slip, SlipEvent(header=h(0, 12.05), sensor_id="left", slip_count=1, p_bar=0.03, zeta=0.01, grasp_id=1))
+    s.put(fb, HapticFeedback(header=h(0, 12.1), amplitude=0.6))
+    thing(3, 12.5, held=False, dropped=True)
+    state(4, 12.6, 0.03)  # not held any more: not a compression
+    thing(4, 20.0, held=False, in_bowl=True)
+    thing(5, 21.0, held=False, in_bowl=True)  # the end is the first time in the bowl
+    rec.stop()
+    s.put(slip, SlipEvent(header=h(1, 22.0), sensor_id="left", slip_count=2, p_bar=0.03, zeta=0.02, grasp_id=1))  # after stop()
+    res = RunResult(build_protocol(["plum"], quick=True)[0])
+    rec.measure(res)
+    assert res.duration_s == pytest.approx(20.0 - 10.5)
+    assert res.min_opening_m == pytest.approx(0.044)
+    assert (res.slips, res.slip_onsets, res.drops) == (1, 1, 1)
+    assert res.stalls == 1 and res.max_gap_s == pytest.approx(STALL_S + 0.2)
+    tr = rec.feedback_trace("plum")
+    assert tr["t_s"] == [pytest.approx(2.1)] and tr["slip_events_s"] == [pytest.approx(2.05)]
+    assert tr["t_start_s"] == pytest.approx(0.5) and tr["t_end_s"] == pytest.approx(10.0)
+    s.subs[fb](FakeSession.Sample(fb, b"not msgpack"))  # counted, not raised
+    assert rec.errors == 1
+    rec.close()
 
 
 @pytest.mark.integration

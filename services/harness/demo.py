@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, decode
+from t2h.schemas.codec import decode
 from t2h.schemas.messages import CalibrationStatus, HapticFeedback, Health, SimContact
+from t2h.services.runtime.collect import Collector
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.launcher import ProcessGroup, free_port
 from t2h.services.runtime.service import open_session
@@ -29,54 +30,48 @@ ROBOT = "panda"
 
 
 class Recorder:
-    """Collects what the demo shows (callbacks only decode and append)."""
+    """Collects what the demo shows, through runtime Collectors (their callbacks only record)."""
 
     def __init__(self, session):
         self.t0 = time.monotonic()
         self.feedback: list[tuple[float, HapticFeedback, float]] = []  # (t, msg, latency_ms)
-        self.depth: list[tuple[float, float]] = []
         self.health: dict[str, Health] = {}
-        self.status: CalibrationStatus | None = None
-        self.errors = 0
-        self._subs = [
-            session.declare_subscriber(keys.haptic_feedback(ROBOT), self._on_feedback),
-            session.declare_subscriber(keys.sim_contact(ROBOT, "left"), self._on_contact),
-            session.declare_subscriber(keys.health_all(ROBOT), self._on_health),
-            session.declare_subscriber(keys.calibration_status(ROBOT), self._on_status),
-        ]
+        # Arrival on the wall clock for the feedback: frame stamps are wall ns (speed 1).
+        self._fb = Collector(session, keys.haptic_feedback(ROBOT), HapticFeedback, keep=1,
+                             on_message=self._on_feedback, clock=time.time_ns)
+        self._contact = Collector(session, keys.sim_contact(ROBOT, "left"), SimContact)
+        self._health = Collector(session, keys.health_all(ROBOT), Health, keep=1, on_message=self._on_health)
+        self._status = Collector(session, keys.calibration_status(ROBOT), CalibrationStatus, keep=1)
+        self._cols = (self._fb, self._contact, self._health, self._status)
 
-    def _on_feedback(self, sample):
-        now_ns = time.time_ns()
-        try:
-            msg = decode(sample.payload.to_bytes(), HapticFeedback)
-        except DecodeError:
-            self.errors += 1
-            return
+    def _on_feedback(self, msg: HapticFeedback, now_ns: int) -> None:
         lat = (now_ns - max(msg.frame_stamps_ns.values())) / 1e6 if msg.frame_stamps_ns else float("nan")
         self.feedback.append((time.monotonic() - self.t0, msg, lat))
 
-    def _on_contact(self, sample):
-        try:
-            self.depth.append((time.monotonic() - self.t0, decode(sample.payload.to_bytes(), SimContact).depth_m))
-        except DecodeError:
-            self.errors += 1
+    def _on_health(self, h: Health, _t: float) -> None:
+        self.health[h.service] = h
 
-    def _on_health(self, sample):
-        try:
-            h = decode(sample.payload.to_bytes(), Health)
-            self.health[h.service] = h
-        except DecodeError:
-            self.errors += 1
+    @property
+    def depth(self) -> list[tuple[float, float]]:
+        """(t since start [s], press depth [m]) of the left gel's contact."""
+        return [(t - self.t0, m.depth_m) for t, m in self._contact.items]
 
-    def _on_status(self, sample):
-        try:
-            self.status = decode(sample.payload.to_bytes(), CalibrationStatus)
-        except DecodeError:
-            self.errors += 1
+    @property
+    def last_depth(self) -> float:
+        m = self._contact.last()
+        return m.depth_m if m is not None else 0.0
+
+    @property
+    def status(self) -> CalibrationStatus | None:
+        return self._status.last()
+
+    @property
+    def errors(self) -> int:
+        return sum(c.errors for c in self._cols)
 
     def close(self):
-        for s in self._subs:
-            s.undeclare()
+        for c in self._cols:
+            c.close()
 
 
 class Progress:
@@ -197,7 +192,7 @@ def run_tactile_demo(out: Path, seed: int = 0, quick: bool = False) -> dict:
         press = group.start("press", ["press", *press_cfg])
         while press.alive():
             check_children() if press.alive() else None
-            phase = "pressing" if rec.depth and rec.depth[-1][1] > 0 else "resting"
+            phase = "pressing" if rec.last_depth > 0 else "resting"
             progress.show(elapsed(), f"{phase} (script {elapsed() - press_start:4.1f} s)", last_f())
             time.sleep(0.1)
         time.sleep(1.0)
@@ -257,41 +252,34 @@ def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grap
     haptics, autonomy, commander(kinematic), world, operator); the demo adds a listener for the
     latency figures and the services' health.
     """
-    from t2h.services.runtime.clock import Clock
-
-    from .experiment import Experiment, Progress, RunnerConfig, RunSpec, plot_feedback, run_seed
+    from .experiment.plots import plot_feedback
+    from .experiment.progress import Progress as RunProgress
+    from .experiment.protocol import RunSpec, run_seed
+    from .experiment.runner import Experiment, RunnerConfig
 
     cfg = RunnerConfig(speed=speed, out=out, seed=seed, variation=0.0)
     spec = RunSpec(0, obj, "experienced", "experienced", pa, 0, run_seed(seed, obj, "experienced", pa, 0))
-    progress = Progress(1)
+    progress = RunProgress(1)
     lat_ms: list[float] = []
     health: dict[str, Health] = {}
+
+    def on_feedback(m: HapticFeedback, now_ns: int) -> None:
+        if m.state == "active" and m.frame_stamps_ns:
+            lat_ms.append((now_ns - max(m.frame_stamps_ns.values())) / 1e6 / speed)  # wall ms
+
+    def on_health(h: Health, _t: float) -> None:
+        health[h.service] = h
+
     with Experiment(cfg, progress) as exp:
-        clock = Clock(speed, exp.epoch_ns)
-
-        def on_feedback(sample):
-            now = clock.now_ns()
-            try:
-                m = decode(sample.payload.to_bytes(), HapticFeedback)
-            except DecodeError:
-                return
-            if m.state == "active" and m.frame_stamps_ns:
-                lat_ms.append((now - max(m.frame_stamps_ns.values())) / 1e6 / speed)  # wall ms
-
-        def on_health(sample):
-            try:
-                h = decode(sample.payload.to_bytes(), Health)
-            except DecodeError:
-                return
-            health[h.service] = h
-
-        subs = [exp.session.declare_subscriber(keys.haptic_feedback(ROBOT), on_feedback),
-                exp.session.declare_subscriber(keys.health_all(ROBOT), on_health)]
+        # Arrival on the experiment's simulated clock, which stamps the frames.
+        cols = [Collector(exp.session, keys.haptic_feedback(ROBOT), HapticFeedback, keep=1, on_message=on_feedback,
+                          clock=exp.clock.now_ns),
+                Collector(exp.session, keys.health_all(ROBOT), Health, keep=1, on_message=on_health)]
         try:
             result = exp.run(spec, keep_trace=True)
         finally:
-            for sub in subs:
-                sub.undeclare()
+            for c in cols:
+                c.close()
         progress.finished(result)
         traces = dict(exp.traces)
         codes = exp.close()

@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, decode
 from t2h.schemas.messages import AutonomyState, HapticFeedback, RobotState
+from t2h.services.runtime.collect import Collector
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.launcher import ProcessGroup
 from t2h.services.runtime.service import open_session
@@ -104,32 +104,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Status:
-    def __init__(self, session, robot: str):
-        self.f = None
-        self.robot = None
-        self.autonomy = None
-        self._subs = [
-            session.declare_subscriber(keys.haptic_feedback(robot), lambda s: self._set("f", s, HapticFeedback)),
-            session.declare_subscriber(keys.robot_state(robot), lambda s: self._set("robot", s, RobotState)),
-            session.declare_subscriber(keys.autonomy_state(robot), lambda s: self._set("autonomy", s, AutonomyState)),
-        ]
+    """The newest feedback, robot state and autonomy state, for the one-line status."""
 
-    def _set(self, name, sample, model):
-        try:
-            setattr(self, name, decode(sample.payload.to_bytes(), model))
-        except DecodeError:
-            pass
+    def __init__(self, session, robot: str):
+        self._f = Collector(session, keys.haptic_feedback(robot), HapticFeedback, keep=1)
+        self._robot = Collector(session, keys.robot_state(robot), RobotState, keep=1)
+        self._autonomy = Collector(session, keys.autonomy_state(robot), AutonomyState, keep=1)
 
     def line(self) -> str:
-        f = f"f={self.f.amplitude:4.2f} ({self.f.state})" if self.f else "f=- (no haptics yet)"
-        r = (f"gripper={self.robot.gripper_width_m * 1000:5.1f} mm mode={self.robot.mode}" if self.robot
+        fb, rs, au = self._f.last(), self._robot.last(), self._autonomy.last()
+        f = f"f={fb.amplitude:4.2f} ({fb.state})" if fb else "f=- (no haptics yet)"
+        r = (f"gripper={rs.gripper_width_m * 1000:5.1f} mm mode={rs.mode}" if rs
              else "robot=- (no commander yet)")
-        a = f"autonomy={self.autonomy.state} slips={self.autonomy.slip_count}" if self.autonomy else "autonomy=-"
+        a = f"autonomy={au.state} slips={au.slip_count}" if au else "autonomy=-"
         return f"{f}  {r}  {a}"
 
     def close(self):
-        for s in self._subs:
-            s.undeclare()
+        for c in (self._f, self._robot, self._autonomy):
+            c.close()
 
 
 def main(argv: list[str] | None = None) -> int:
