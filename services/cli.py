@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "script-operator": ("t2h.services.command.script_operator.service",
                         "plays a script (a timeline of controller states) as the operator"),
     "world": ("t2h.services.sim.service", "simulated object between the fingers"),
-    "press": ("t2h.services.sim.press", "scripted press-and-release of a simulated object on the sim gels"),
+    "press": ("t2h.services.sim.press.service", "scripted press-and-release of a simulated object on the sim gels"),
     # the harness (starts and drives services)
     "up": ("t2h.services.harness.up", "start every service as separate processes"),
     "demo": ("t2h.services.harness.demo", "run the whole simulated loop, print a summary and plot feedback"),
