@@ -3,14 +3,14 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import Frozen, SensorIds, ServiceSettings
 
 
 class AutonomyConfig(Frozen):
     enabled: bool = Field(True, description="partial autonomy on at start (toggle at runtime: button or query)")
-    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="the two finger sensors")
+    sensors: SensorIds = Field(default_factory=lambda: ["left", "right"], description="the two finger sensors")
     eps_t: float = Field(0.01, gt=0, lt=1, description="touch threshold eps_t on p [-] (paper: 0.01)")
     n_reference: int = Field(10, ge=1, le=85, description="frames in each slippage reference [frames] (paper: N=10)")
     c: int = Field(2, ge=1, le=16, description="consecutive binary images in V [frames] (paper: c=2)")
@@ -24,14 +24,6 @@ class AutonomyConfig(Frozen):
     tighten_timeout_ms: float = Field(1000.0, gt=0, description="re-reference anyway if the tightening is not seen [ms]")
     state_rate_hz: float = Field(10.0, gt=0, le=200, description="state publication rate [Hz]")
 
-    @field_validator("sensors")
-    @classmethod
-    def _ids(cls, v: list[str]) -> list[str]:
-        from t2h.schemas.keys import check_id
-
-        if not v or len(set(v)) != len(v):
-            raise ValueError("sensors must be a non-empty list of unique ids")
-        return [check_id(i, "sensor id") for i in v]
 
 
 class AutonomySettings(ServiceSettings):

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import Frozen, SensorIds, ServiceSettings
 
 
 class HapticsConfig(Frozen):
-    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="sensor ids to combine")
+    sensors: SensorIds = Field(default_factory=lambda: ["left", "right"], description="sensor ids to combine")
     alpha: float = Field(1000.0, gt=0, description="gain alpha of f = log10(1+alpha p)/log10(1+alpha) [-] (paper: 1000)")
     n_reference: int = Field(10, ge=1, le=85, description="frames averaged into the reference image R [frames] (paper: N=10)")
     k_noise: int = Field(100, ge=1, le=100000, description="frames used to tune the noise threshold eta [frames] (paper: K=100)")
@@ -32,14 +32,6 @@ class HapticsConfig(Frozen):
     slip_pattern_ms: float = Field(300.0, gt=0, le=5000, description="duration of the slip pattern [ms]")
     slip_pulse_ms: float = Field(60.0, gt=0, le=1000, description="on/off period of the slip pattern's pulses [ms]")
 
-    @field_validator("sensors")
-    @classmethod
-    def _ids(cls, v: list[str]) -> list[str]:
-        from t2h.schemas.keys import check_id
-
-        if not v or len(set(v)) != len(v):
-            raise ValueError("sensors must be a non-empty list of unique ids")
-        return [check_id(i, "sensor id") for i in v]
 
 
 class HapticsSettings(ServiceSettings):

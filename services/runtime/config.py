@@ -20,10 +20,12 @@ import tomllib
 import types
 import typing
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import pydantic
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from t2h.schemas.keys import check_id
 
 SETTINGS_ENTRY_POINTS = "t2h.settings"
 
@@ -44,6 +46,18 @@ def settings_model(section: str) -> type["ServiceSettings"]:
         raise ConfigError(f"no service has a [{section}] table")
     module, _, name = where.partition(":")
     return getattr(importlib.import_module(module), name)
+
+
+def _sensor_ids(v: list[str]) -> list[str]:
+    if not v:
+        raise ValueError("at least one sensor id")
+    if len(set(v)) != len(v):
+        raise ValueError("sensor ids must be unique")
+    return [check_id(i, "sensor id") for i in v]
+
+
+#: A non-empty list of unique sensor ids, each a single key chunk.
+SensorIds = Annotated[list[str], AfterValidator(_sensor_ids)]
 
 
 class Frozen(BaseModel):

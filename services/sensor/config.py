@@ -28,9 +28,9 @@ from __future__ import annotations
 import logging
 from typing import Annotated, Any, ClassVar, Literal, Union
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, model_validator
 
-from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import Frozen, SensorIds, ServiceSettings
 
 Resolution = Literal["QVGA", "VGA"]
 #: DIGIT modes by name -> (width, height) [px]; the simulator renders the same sizes.
@@ -129,7 +129,7 @@ def _table(value: Any) -> Any:
 
 
 class SensorConfig(Frozen):
-    ids: list[str] = Field(default_factory=lambda: list(DEFAULT_IDS),
+    ids: SensorIds = Field(default_factory=lambda: list(DEFAULT_IDS),
                            description="sensor ids served by this process (one key chunk each)")
     default: DriverConfig = Field(
         default_factory=SimConfig,
@@ -180,16 +180,6 @@ class SensorConfig(Frozen):
         data["per_sensor"] = merged
         return data
 
-    @field_validator("ids")
-    @classmethod
-    def _ids(cls, v: list[str]) -> list[str]:
-        from t2h.schemas.keys import check_id
-
-        if not v:
-            raise ValueError("at least one sensor id")
-        if len(set(v)) != len(v):
-            raise ValueError("sensor ids must be unique")
-        return [check_id(i, "sensor id") for i in v]
 
     @model_validator(mode="after")
     def _complete(self):

@@ -24,20 +24,20 @@ from pathlib import Path
 from typing import ClassVar, Literal
 
 import cv2
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError
 from t2h.schemas.messages import TactileFrame
 from t2h.services.runtime.cli import settings_parser, setup_logging
-from t2h.services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
+from t2h.services.runtime.config import ConfigError, Frozen, SensorIds, ServiceSettings, load_settings
 from t2h.services.runtime.images import frame_to_array
 from t2h.services.runtime.service import Service
 from t2h.services.tactile.recording import RecordingWriter
 
 
 class RecordConfig(Frozen):
-    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="sensor ids to record")
+    sensors: SensorIds = Field(default_factory=lambda: ["left", "right"], description="sensor ids to record")
     out: str = Field("", description="output folder; empty = recordings/<UTC date-time>")
     duration_s: float = Field(0.0, ge=0, description="stop after this long [simulated s]; 0 = until stopped")
     frames: int = Field(0, ge=0, description="stop once every sensor has this many frames; 0 = no limit")
@@ -46,14 +46,6 @@ class RecordConfig(Frozen):
     buffer_frames: int = Field(256, ge=1, le=100000, description="frames buffered per sensor while writing")
     progress_interval_s: float = Field(1.0, gt=0, description="progress line period on stderr [wall s]")
 
-    @field_validator("sensors")
-    @classmethod
-    def _sensors(cls, v: list[str]) -> list[str]:
-        if not v:
-            raise ValueError("at least one sensor id")
-        if len(set(v)) != len(v):
-            raise ValueError("sensor ids must be unique")
-        return [keys.check_id(s, "sensor id") for s in v]
 
 
 class RecordSettings(ServiceSettings):
