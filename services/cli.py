@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "script-operator": ("t2h.services.command.script_operator.service",
                         "plays a script (a timeline of controller states) as the operator"),
     "world": ("t2h.services.sim.service", "simulated object between the fingers"),
-    "press": ("t2h.services.sim.press", "scripted press-and-release of a simulated object on the sim gels"),
+    "press": ("t2h.services.sim.press.service", "scripted press-and-release of a simulated object on the sim gels"),
     # the harness (starts and drives services)
     "up": ("t2h.services.harness.up", "start every service as separate processes"),
     "demo": ("t2h.services.harness.demo", "run the whole simulated loop, print a summary and plot feedback"),
@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("t2h.services.tools.replay", "republish a recording on Zenoh; through haptics/autonomy, compare f"),
     "sample-session": ("t2h.services.tools.sample_session", "record the small grasp-with-slip session of the replay test"),
     "view": ("t2h.services.tools.view", "live Foxglove WebSocket view of a running system (loopback by default)"),
+    "certs": ("t2h.services.tools.certs", "make the lab CA, each site's certificate and the passwords (mTLS, ACL)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),
     "bench": ("t2h.bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),
