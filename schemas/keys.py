@@ -106,6 +106,8 @@ class KeySpec:
 TACTILE_FRAME = KeySpec("tactile/{sensor}/frame", m.TactileFrame, "sensor", IMAGES, "raw image, edge host")
 TACTILE_JPEG = KeySpec("tactile/{sensor}/jpeg", m.TactileFrame, "sensor", IMAGES, "JPEG image, thin links (opt-in)")
 TACTILE_CONTACT = KeySpec("tactile/{sensor}/contact", m.SensorContact, "haptics", STATE, "p per sensor, each frame")
+TACTILE_VARIATION = KeySpec("tactile/{sensor}/variation", m.VariationImage, "haptics", IMAGES,
+                            "Algorithm 1's binary image, a few Hz, computed only while subscribed (views)")
 HAPTIC_FEEDBACK = KeySpec("haptics/feedback", m.HapticFeedback, "haptics", FEEDBACK, "f per frame, 20 Hz when idle")
 CALIBRATION_STATUS = KeySpec("haptics/calibration", m.CalibrationStatus, "haptics", EVENT, "progress and result")
 CALIBRATE = KeySpec("ctl/haptics/calibrate", m.CalibrationRequest, "any (commander: B button)", REQUEST,
@@ -128,7 +130,7 @@ HEALTH_KEY = KeySpec("health/{service}/{instance}", m.Health, "every service", H
 ALIVE = KeySpec("alive/{service}/{instance}", None, "every service", HEALTH, "liveliness token")
 
 KEY_TABLE: tuple[KeySpec, ...] = (
-    TACTILE_FRAME, TACTILE_JPEG, TACTILE_CONTACT, HAPTIC_FEEDBACK, CALIBRATION_STATUS, CALIBRATE, CONTROLLER_STATE,
+    TACTILE_FRAME, TACTILE_JPEG, TACTILE_CONTACT, TACTILE_VARIATION, HAPTIC_FEEDBACK, CALIBRATION_STATUS, CALIBRATE, CONTROLLER_STATE,
     ROBOT_STATE, ROBOT_COMMAND, GRASP_TIGHTEN, ESTOP, AUTONOMY_ENABLE, AUTONOMY_STATE, SLIP_EVENT, SIM_CONTACT,
     SIM_OBJECT, HEALTH_KEY, ALIVE,
 )
@@ -145,6 +147,11 @@ def tactile_jpeg(robot: str, sensor: str) -> str:
 
 def tactile_contact(robot: str, sensor: str) -> str:
     return TACTILE_CONTACT.key(robot, sensor=sensor)
+
+
+def tactile_variation(robot: str, sensor: str) -> str:
+    """Algorithm 1's binary images of one sensor (published only while someone subscribes)."""
+    return TACTILE_VARIATION.key(robot, sensor=sensor)
 
 
 def tactile_frames_all(robot: str) -> str:
@@ -213,6 +220,38 @@ def health(robot: str, service: str, instance: str) -> str:
 
 def health_all(robot: str) -> str:
     return _k(robot, "health", "**")
+
+
+def robot_all(robot: str) -> str:
+    """``t2h/<robot>/**``: every stream of one robot (recorder, view)."""
+    return _k(robot, "**")
+
+
+def robot_prefix(robot: str) -> str:
+    """``t2h/<robot>/``: what every key of one robot starts with."""
+    return _k(robot) + "/"
+
+
+def below(robot: str, pattern: str) -> str:
+    """A key expression below ``t2h/<robot>/`` from a user's pattern (``tactile/**``, ``haptics/feedback``):
+    each chunk an id, ``*`` or ``**``; raises ValueError otherwise."""
+    chunks = pattern.strip("/").split("/")
+    if not pattern.strip("/") or any(not (c in ("*", "**") or _ID.match(c)) for c in chunks):
+        raise ValueError(f"key pattern {pattern!r}: chunks must be ids, * or ** (e.g. tactile/**)")
+    return _k(robot, *chunks)
+
+
+def spec_of(robot: str, key: str) -> KeySpec | None:
+    """The :class:`KeySpec` a concrete key was built from (None for a key of no spec)."""
+    prefix = robot_prefix(robot)
+    if not key.startswith(prefix):
+        return None
+    rest = key[len(prefix):]
+    for spec in KEY_TABLE:
+        rx = "^" + re.sub(r"\\\{(\w+)\\\}", "[a-z0-9_]{1,64}", re.escape(spec.template)) + "$"
+        if re.match(rx, rest):
+            return spec
+    return None
 
 
 def alive(robot: str, service: str, instance: str) -> str:

@@ -79,6 +79,29 @@ class SensorContact(Message):
     compat: Literal["paper", "authors-code"] = Field(default="paper", description="detector variant (haptics.compat)")
 
 
+class VariationImage(Message):
+    """Algorithm 1's binary image B of one frame (255 where the difference to the reference is at
+    least eta), for a live view: published by the haptics service at a reduced rate, and only while
+    someone subscribes to it."""
+
+    SCHEMA = "t2h.VariationImage"
+    VERSION = 1
+
+    header: Header  # stamp_ns = acquisition stamp of the tactile frame it was computed from
+    sensor_id: Id
+    height: int = Field(ge=1, le=MAX_IMAGE_SIDE)
+    width: int = Field(ge=1, le=MAX_IMAGE_SIDE)
+    p: Unit = Field(description="variation ratio of the same frame, [0,1]")
+    data: bytes = Field(description="height x width bytes, 0 or 255 (mono8)")
+
+    @model_validator(mode="after")
+    def _check_size(self) -> "VariationImage":
+        if len(self.data) != self.height * self.width:
+            raise ValueError(f"mono8 {self.width}x{self.height} needs {self.height * self.width} bytes, "
+                             f"got {len(self.data)}")
+        return self
+
+
 class HapticFeedback(Message):
     """Algorithm 2's output: the vibration the operator should feel."""
 
@@ -325,6 +348,7 @@ class ObjectState(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     TactileFrame,
     SensorContact,
+    VariationImage,
     HapticFeedback,
     CalibrationRequest,
     CalibrationStatus,

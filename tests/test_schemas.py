@@ -32,6 +32,7 @@ SAMPLES: list[m.Message] = [
     m.AutonomyState(header=H, enabled=True, state="monitoring", slip_count=1, zeta=0.02, p_bar={"left": 0.001}),
     m.SlipEvent(header=H, sensor_id="left", p_bar=0.05, zeta=0.01, slip_count=1),
     m.ObjectState(header=H, object_id="grape", position_m=(0.5, 0.1, 0.02), held=True, grip_force_n=2.0),
+    m.VariationImage(header=H, sensor_id="left", height=2, width=3, p=0.5, data=bytes([0, 255, 0, 255, 255, 0])),
 ]
 
 
