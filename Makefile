@@ -11,8 +11,8 @@ TEST_STAMP := $(VENV)/.t2h-test
 .PHONY: demo test lint bench venv clean docs
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
-# may load headless; openssl for the WAN test's certificates.
-TEST_DEBS := libegl1 libgl1 openssl
+# may load headless; openssl for the WAN test's certificates; chromium for the console's browser tests.
+TEST_DEBS := libegl1 libgl1 openssl chromium
 
 $(BIN)/python:
 	@echo "[setup] creating $(VENV) (Python: $$($(PYTHON) --version 2>&1))"
@@ -32,8 +32,8 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting and simulated-robot extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot and console extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)

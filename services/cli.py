@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "script-operator": ("t2h.services.command.script_operator.service",
                         "plays a script (a timeline of controller states) as the operator"),
     "world": ("t2h.services.sim.service", "simulated object between the fingers"),
+    "console": ("t2h.services.console.service", "the operator's web page: live view, calibrate, autonomy, E-stop"),
     "press": ("t2h.services.sim.press.service", "scripted press-and-release of a simulated object on the sim gels"),
     # the harness (starts and drives services)
     "up": ("t2h.services.harness.up", "start every service as separate processes"),

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MAPPED = {"schemas": "t2h.schemas", "services": "t2h.services", "bench": "t2h.bench", "t2h": "t2h"}
 LIBRARIES = {"runtime", "tactile"}
 SERVICES = {"sensor", "haptics", "autonomy", "sim", "command.quest_bridge", "command.commander",
-            "command.script_operator"}
+            "command.script_operator", "console"}
 
 
 def pyproject() -> dict:
@@ -173,6 +173,7 @@ def test_the_wheel_installs_only_t2h(tmp_path):
     tops = {n.split("/")[0] for n in names}
     assert {t for t in tops if not t.endswith(".dist-info")} == {"t2h"}, sorted(tops)
     assert any(n.startswith("t2h/services/haptics/") for n in names)
+    assert {f"t2h/services/console/static/{f}" for f in ("index.html", "app.js", "style.css")} <= set(names)
     assert any(n.startswith("t2h/schemas/") for n in names) and any(n.startswith("t2h/bench/") for n in names)
     assert not any(n.startswith(("t2h/tests/", "tests/")) for n in names)
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
