@@ -235,3 +235,20 @@ def commander_has_stream(robot: Collector[RobotState], timeout: float = 15.0) ->
     operator sends nothing pressed, a reported command age means a release has been seen."""
     return wait_until(lambda: (s := robot.last()) is not None and s.last_command_age_ms is not None and s,
                       timeout=timeout, what="the commander receiving the operator's stream")
+
+
+# ---- browser tests (the console): Debian's Chromium driven by Playwright --------------------------------
+CHROMIUM = "/usr/bin/chromium"
+#: no GPU, no sandbox (root in CI), nothing fetched from the network by the browser itself
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def chromium(playwright, user_data_dir: Path, width: int = 1400, height: int = 1000):
+    """A headless Chromium context with a fresh profile in ``user_data_dir`` (Playwright's own browser
+    download is not used: it cannot be fetched here; ``make test`` installs Debian's ``chromium``)."""
+    if not Path(CHROMIUM).exists():
+        raise AssertionError(f"{CHROMIUM} is missing: apt-get install chromium (make test installs it)")
+    return playwright.chromium.launch_persistent_context(
+        str(user_data_dir), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+        viewport={"width": width, "height": height})

@@ -149,6 +149,7 @@ class ConsoleService(Service):
         self.variations = {s: _Slot(keys.tactile_variation(r, s)) for s in cfg.sensors}
         self.static = load_static()
         self.pages: set[Page] = set()
+        self.last_images: dict[str, str] = {}  # channel -> newest image message (for a page that joins)
         self.inflight: set[str] = set()
         self.stats = {"pages_opened": 0, "refused": 0, "commands": 0, "bad_commands": 0, "rate_limited": 0,
                       "state_pushes": 0, "image_pushes": 0}
@@ -192,6 +193,8 @@ class ConsoleService(Service):
             elif not on and slot.sub is not None:
                 slot.sub.undeclare()
                 slot.sub, slot.raw, slot.used = None, None, 0.0
+        if not on:
+            self.last_images.clear()
 
     def image_messages(self) -> list[tuple[str, dict]]:
         """The image slots that changed since the last call (encoded once for every page)."""
@@ -371,13 +374,17 @@ class ConsoleService(Service):
         if len(self.pages) >= cfg.max_clients:
             self.stats["refused"] += 1
             return web.Response(status=503, text=f"{cfg.max_clients} consoles are open already\n")
-        ws = web.WebSocketResponse(max_msg_size=cfg.max_message_bytes, heartbeat=5.0)
+        # the heartbeat frees the slot of a page that vanished without closing (pong awaited for 5 s: a busy
+        # browser is slow to answer, and dropping it for that would only make it reconnect)
+        ws = web.WebSocketResponse(max_msg_size=cfg.max_message_bytes, heartbeat=10.0)
         await ws.prepare(request)
         page = Page(ws, str(request.remote), cfg, self.clock.monotonic_ns())
         self.pages.add(page)
         self.stats["pages_opened"] += 1
         self._watch_images(True)
         page.push("hello", self.hello())
+        for channel, text in self.last_images.items():
+            page.push(channel, text)
         self.log.info("page connected from %s (%d open)", page.peer, len(self.pages))
         sender = asyncio.get_running_loop().create_task(page.sender())
         try:
@@ -418,7 +425,8 @@ class ConsoleService(Service):
                 await asyncio.sleep(max(0.0, min(next_state, next_image) - time.monotonic()))
                 now = time.monotonic()
                 if now >= next_state:
-                    next_state = max(next_state + state_dt, now)
+                    # behind schedule (a busy machine): start again from now, no burst to catch up
+                    next_state = next_state + state_dt if next_state + state_dt > now else now + state_dt
                     t0 = time.perf_counter()
                     self.ingest()
                     snap = self.view.snapshot(self.clock.monotonic_ns())
@@ -429,10 +437,10 @@ class ConsoleService(Service):
                         page.push("state", text)
                     self.stats["state_pushes"] += bool(self.pages)
                 if now >= next_image:
-                    next_image = max(next_image + image_dt, now)
+                    next_image = next_image + image_dt if next_image + image_dt > now else now + image_dt
                     if self.pages:
                         for channel, body in self.image_messages():
-                            text = json.dumps(body)
+                            text = self.last_images[channel] = json.dumps(body)
                             for page in self.pages:
                                 page.push(channel, text)
                         self.stats["image_pushes"] += 1

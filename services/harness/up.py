@@ -8,6 +8,9 @@ gripper is felt within a second or two) and the Quest bridge listening for the h
 one-line status (feedback, gripper width, autonomy) until SIGINT/SIGTERM, and stops every child it
 started, by PID.
 
+The operator's console (``t2h console``, a web page on 127.0.0.1:8090) starts with them and its
+address is printed (``--console-port 0``: none).
+
 Without ``--sim`` it starts the same set with the drivers of ``--config`` (a real DIGIT, franky):
 the same processes, your hardware.
 """
@@ -51,7 +54,7 @@ def local_addresses() -> list[str]:
 def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]:
     """(name, t2h argv) per child, in start order."""
     common = ["--set", f"robot={args.robot}"] + (["--config", args.config] if args.config else [])
-    extra = {name: [] for name in ("sensor", "haptics", "autonomy", "commander", "world", "quest_bridge")}
+    extra = {name: [] for name in ("sensor", "haptics", "autonomy", "commander", "world", "quest_bridge", "console")}
     for item in args.overrides:
         extra.setdefault("all", []).extend(["--set", item])
     children: list[tuple[str, list[str]]] = [
@@ -78,10 +81,20 @@ def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]
         ]
     order = ["sensor", "haptics"] + ([] if args.no_autonomy else ["autonomy"]) + ["commander"]
     order += (["world"] if world else []) + ["quest_bridge"]
+    if console_enabled(args):
+        extra["console"] += ["--set", f"console.port={args.console_port}"]
+        order.append("console")
     for name in order:
         cmd = name.replace("_", "-")
         children.append((name, [cmd, *common, *extra[name], *extra.get("all", [])]))
     return children
+
+
+def console_enabled(args: argparse.Namespace) -> bool:
+    """The operator's console runs when asked for (a port) and installed (the console extra)."""
+    import importlib.util
+
+    return bool(args.console_port) and importlib.util.find_spec("aiohttp") is not None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="endpoint of the Zenoh router to start (use tcp/0.0.0.0:7447 to let other machines in)")
     p.add_argument("--quest-host", default="0.0.0.0", help="address the Quest bridge listens on")
     p.add_argument("--quest-port", type=int, default=10000, help="port the Quest bridge listens on")
+    p.add_argument("--console-port", type=int, default=8090,
+                   help="port of the operator's console page on 127.0.0.1 (0 = no console)")
     p.add_argument("--no-autonomy", action="store_true", help="do not start the slip-prevention autonomy")
     p.add_argument("--logs", default="out/up/logs", help="folder for the services' logs")
     p.add_argument("--duration", type=float, default=0.0, help="stop by itself after this many seconds (0 = never)")
@@ -159,6 +174,10 @@ def main(argv: list[str] | None = None) -> int:
               f"  Hold A and move the controller to drive the arm; back trigger closes the gripper, side trigger\n"
               f"  opens it; B recalibrates the sensors (nothing touching them). Ctrl-C stops everything.",
               flush=True)
+        if args.console_port:
+            print(f"  Operator console: http://127.0.0.1:{args.console_port}/  (a browser on this machine)"
+                  if console_enabled(args) else "  Operator console: not installed (pip install 't2h[console]')",
+                  flush=True)
         t0 = time.monotonic()
         tty = sys.stderr.isatty()
         last_print = 0.0

@@ -5,15 +5,20 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const STALE_MS = 2000;        // no message for this long = the connection is as good as lost
+const STALE_MS = 2000;        // no message for this long: the page says it has no connection (the state
+                              // pushes come at 10 Hz)
+const DEAD_MS = 6000;         // ... and after this long it drops the socket and connects anew
 const COLORS = { f: "#1d4ed8", p: ["#ea580c", "#059669", "#7c3aed", "#db2777"], slip: "#dc2626" };
 
 let ws = null;
 let live = false;             // hello received and messages arriving
 let lastMsgAt = 0;
+let greeted = false;          // the current socket has had its hello
 let hello = null;
 let state = null;
 let resetToken = null, resetExpires = 0;
+const sentAt = {};
+let nStates = 0;              // state messages rendered (body data-states: what the tests count)
 const images = {};            // "left:frame" -> {img, na, cap}
 
 function el(tag, attrs = {}, text = "") {
@@ -33,10 +38,13 @@ function log(text, ok = true) {
 function send(obj) {
   if (!live || ws === null || ws.readyState !== WebSocket.OPEN) { log("not sent: no connection to the console", false); return; }
   ws.send(JSON.stringify(obj));
+  sentAt[obj.op] = Date.now();  // when each command last left the page (epoch ms), in body data-sent-at
+  document.body.dataset.sentAt = JSON.stringify(sentAt);
 }
 
 // ---- connection ---------------------------------------------------------------------------
 function setLive(on, why) {
+  if (live !== on) console.log(on ? "console connection live" : "console connection lost: " + why);
   live = on;
   document.body.classList.toggle("offline", !on);
   const c = $("conn");
@@ -49,9 +57,11 @@ function connect() {
   const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws";
   const sock = new WebSocket(url);
   ws = sock;
+  greeted = false;
   sock.onmessage = (ev) => {
     if (sock !== ws) return;
     lastMsgAt = performance.now();
+    if (greeted && !live) setLive(true);  // data flows again after a silence
     let msg;
     try { msg = JSON.parse(ev.data); } catch (e) { return; }
     handle(msg);
@@ -64,10 +74,16 @@ function connect() {
   };
 }
 
+let lastTick = performance.now();
 setInterval(() => {
-  if (live && performance.now() - lastMsgAt > STALE_MS) {
-    setLive(false, "no data for " + (STALE_MS / 1000) + " s");
-    if (ws !== null) { const s = ws; ws = null; s.close(); setTimeout(connect, 500); }
+  const now = performance.now();
+  // A timer that fires late means this page itself was not running (a busy machine, a hidden tab):
+  // the messages that came meanwhile are still queued behind this callback, so do not blame the console yet.
+  if (now - lastTick > 1000) lastMsgAt = Math.max(lastMsgAt, now - STALE_MS / 2);
+  lastTick = now;
+  if (greeted && now - lastMsgAt > STALE_MS) {
+    if (live) setLive(false, "no data for " + (STALE_MS / 1000) + " s");
+    if (now - lastMsgAt > DEAD_MS && ws !== null) { const s = ws; ws = null; s.close(); setTimeout(connect, 500); }
   }
   if (resetToken !== null) {
     const left = Math.max(0, (resetExpires - performance.now()) / 1000);
@@ -79,7 +95,9 @@ setInterval(() => {
 function handle(msg) {
   switch (msg.type) {
     case "hello": onHello(msg); break;
-    case "state": state = msg; renderState(); break;
+    case "state":
+      state = msg; renderState();
+      document.body.dataset.states = String(++nStates); break;
     case "image": renderImage(msg); break;
     case "result": log(msg.op + ": " + msg.text, msg.ok); break;
     case "reset_armed":
@@ -89,9 +107,13 @@ function handle(msg) {
 }
 
 function onHello(msg) {
+  greeted = true;
+  const same = hello !== null && JSON.stringify(hello.sensors) === JSON.stringify(msg.sensors);
   hello = msg;
+  document.body.dataset.hellos = String(Number(document.body.dataset.hellos || 0) + 1);
   $("robot-id").textContent = "\u2014 robot " + msg.robot;
   $("plot-window").textContent = msg.plot_window_s;
+  if (same) { setLive(true); return; }  // a reconnect: keep the image slots as they are
   const box = $("images");
   box.textContent = "";
   for (const kind of ["frame", "variation"]) {
@@ -167,27 +189,31 @@ function renderState() {
   renderControls();
 }
 
+// Set a property only when it changes: the controls are re-rendered at every state message, and a
+// button whose content is replaced under the pointer ten times a second is a poor thing to click.
+function put(e, prop, value) { if (e[prop] !== value) e[prop] = value; }
+
 function renderControls() {
-  const b = $("estop"), small = el("small");
+  const b = $("estop");
   const r = state && state.robot, busy = (state && state.busy) || [];
-  let text = "E-STOP", cls = "estop";
+  let text = "E-STOP", sub, cls = "estop", mode;
   if (!live) {
-    cls += " unreachable"; small.textContent = "cannot reach the robot: no connection to the console";
+    cls += " unreachable"; sub = "cannot reach the robot: no connection to the console"; mode = "offline";
   } else if (r && r.estop && !r.stale) {
-    text = "E-STOP ENGAGED"; cls += " latched"; small.textContent = "latched by the commander; reset below";
+    text = "E-STOP ENGAGED"; cls += " latched"; sub = "latched by the commander; reset below"; mode = "latched";
   } else if (!state || !state.commander_alive || !r || r.stale) {
-    cls += " unreachable"; small.textContent = "commander not reachable: the request may not arrive";
+    cls += " unreachable"; sub = "commander not reachable: the request may not arrive"; mode = "unreachable";
   } else {
-    small.textContent = busy.includes("estop") ? "sending\u2026" : "stops the arm, latched until reset";
+    sub = busy.includes("estop") ? "sending\u2026" : "stops the arm, latched until reset"; mode = "armed";
   }
-  b.className = cls;
-  b.disabled = !live;
-  b.textContent = text;
-  b.append(small);
-  b.dataset.state = !live ? "offline" : r && r.estop ? "latched" : "armed";
-  $("estop-reset").disabled = !live || !(r && r.estop);
-  for (const id of ["calibrate", "autonomy-on", "autonomy-off"]) $(id).disabled = !live;
-  if (!live || !(r && r.estop)) cancelReset();
+  put(b, "className", cls);
+  put(b, "disabled", !live);
+  put(b.firstChild, "nodeValue", text);
+  put(b.querySelector("small"), "textContent", sub);
+  if (b.dataset.state !== mode) b.dataset.state = mode;
+  put($("estop-reset"), "disabled", !live || !(r && r.estop));
+  for (const id of ["calibrate", "autonomy-on", "autonomy-off"]) put($(id), "disabled", !live);
+  if (resetToken !== null && (!live || !(r && r.estop))) cancelReset();
 }
 
 function renderImage(m) {
@@ -260,7 +286,9 @@ function renderPlot(p) {
   g.strokeStyle = COLORS.slip; g.fillStyle = COLORS.slip; g.lineWidth = 2; g.setLineDash([5, 3]);
   for (const [t, sensor, n] of p.slips) {
     g.beginPath(); g.moveTo(x(t), 4); g.lineTo(x(t), H - 20); g.stroke();
-    g.fillText("slip " + n + " (" + sensor + ")", x(t) + 3, 16);
+    const label = "slip " + n + " (" + sensor + ")";
+    const lw = g.measureText(label).width;
+    g.fillText(label, x(t) + 3 + lw > W - R ? x(t) - 3 - lw : x(t) + 3, 16);  // stays inside the plot
   }
   g.setLineDash([]);
   let fmax = 0;
