@@ -246,8 +246,7 @@ def test_a_killed_haptics_process_shows_dead_within_2_s(page, system):
     assert dt < 2.0
     system.procs["haptics"].stop()
     # the feedback goes stale on the page too
-    wait_js(page, "document.getElementById('f-state').textContent === 'no haptics feedback' || "
-                           "document.getElementById('f-stale').textContent.startsWith('no feedback')", timeout_ms=5000)
+    wait_js(page, "document.getElementById('f-state').textContent === 'stale'", timeout_ms=5000)
 
 
 def test_a_page_that_lost_its_console_says_so_and_comes_back(page, system):

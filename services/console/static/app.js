@@ -175,7 +175,8 @@ function renderState() {
   }
   if (f) {
     $("f-now").textContent = f.f.toFixed(2);
-    pill("f-state", f.state + (f.pattern === "slip" ? " (slip)" : ""), f.state === "active" ? "ok" : "warn");
+    pill("f-state", f.stale ? "stale" : f.state + (f.pattern === "slip" ? " (slip)" : ""),
+         f.stale ? "bad" : f.state === "active" ? "ok" : "warn");
     $("f-stale").textContent = f.stale ? "no feedback for " + (f.age_ms / 1000).toFixed(1) + " s" :
       f.stale_sensors.length ? "stale sensors: " + f.stale_sensors.join(", ") : "";
   } else {
@@ -243,7 +244,7 @@ function renderServices(rows) {
     st.append(el("span", { class: "pill " + (r.status === "alive" ? "ok" : r.status === "dead" ? "bad" : "warn") },
                  r.status + (r.status !== "alive" ? " " + r.since_s.toFixed(0) + " s" : "")));
     tr.append(el("td", {}, r.service + (r.instance !== r.service ? "/" + r.instance : "")), st,
-              el("td", {}, r.health || "-"), el("td", {}, r.uptime_s !== null ? r.uptime_s.toFixed(0) + " s" : "-"),
+              el("td", {}, r.health === null ? "-" : r.status === "dead" ? "last: " + r.health : r.health), el("td", {}, r.uptime_s !== null ? r.uptime_s.toFixed(0) + " s" : "-"),
               el("td", { class: "lat" }, lat || "-"), el("td", { class: "small" }, r.flags.join(" ")));
     tb.append(tr);
   }
