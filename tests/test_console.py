@@ -522,3 +522,31 @@ def test_variation_images_are_asked_for_only_while_a_page_is_open(console, zsess
     finally:
         stop.set()
         pub.undeclare()
+
+
+# ---- images for the page --------------------------------------------------------------------------
+def test_images_are_encoded_for_the_page_in_their_own_colours():
+    import cv2
+    import numpy as np
+
+    from t2h.schemas.messages import TactileFrame
+    from t2h.services.console.logic import frame_jpeg, image_message, variation_png
+
+    red_rgb = np.zeros((24, 32, 3), np.uint8)
+    red_rgb[:, :, 0] = 255
+    for fmt, data in (("rgb8", red_rgb), ("bgr8", red_rgb[:, :, ::-1].copy())):
+        msg = TactileFrame(header=header(), sensor_id="left", height=24, width=32, pixel_format=fmt,
+                           data=data.tobytes())
+        back = cv2.imdecode(np.frombuffer(frame_jpeg(msg, 90), np.uint8), cv2.IMREAD_COLOR)  # BGR
+        assert back[12, 16, 2] > 200 and back[12, 16, 0] < 60, fmt  # red either way
+    jpeg = TactileFrame(header=header(), sensor_id="left", height=24, width=32, encoding="jpeg",
+                        data=frame_jpeg(msg, 90))
+    assert frame_jpeg(jpeg, 90) == jpeg.data  # a JPEG stream is passed on as it is
+    binary = np.zeros((6, 8), np.uint8)
+    binary[2:4, 3:6] = 255
+    v = VariationImage(header=header(), sensor_id="left", height=6, width=8, p=6 / 48, data=binary.tobytes())
+    png = variation_png(v)
+    assert (cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE) == binary).all()  # lossless
+    m = image_message("left", "variation", png, "image/png", 12.0, p=v.p)
+    assert base64.b64decode(m["data"]) == png and m["p"] == 0.125
+    assert image_message("left", "frame", None, "", None, note="no frames")["data"] is None

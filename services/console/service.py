@@ -376,7 +376,8 @@ class ConsoleService(Service):
             return web.Response(status=503, text=f"{cfg.max_clients} consoles are open already\n")
         # the heartbeat frees the slot of a page that vanished without closing (pong awaited for 5 s: a busy
         # browser is slow to answer, and dropping it for that would only make it reconnect)
-        ws = web.WebSocketResponse(max_msg_size=cfg.max_message_bytes, heartbeat=10.0)
+        # (timeout: the wait for a page's close handshake, so a stopping console is not held up by one)
+        ws = web.WebSocketResponse(max_msg_size=cfg.max_message_bytes, heartbeat=10.0, timeout=2.0)
         await ws.prepare(request)
         page = Page(ws, str(request.remote), cfg, self.clock.monotonic_ns())
         self.pages.add(page)
