@@ -280,6 +280,17 @@ def test_the_console_binds_to_loopback_unless_the_lan_is_asked_for():
         assert s.console.host == host
 
 
+@pytest.mark.parametrize("override", [
+    "console.sensors=[]", 'console.sensors=["a", "a"]', 'console.sensors=["Left"]',
+    "console.sensors=" + str([f"s{i}" for i in range(9)]).replace("'", '"'),
+    'console.allowed_hosts=["lab-pc:8090"]', 'console.allowed_origins=["lab-pc:8090"]',
+    'console.allowed_origins=["http://lab-pc:8090/"]', "console.max_message_bytes=100000",
+])
+def test_console_settings_refuse(override):
+    with pytest.raises(ConfigError):
+        load_settings(ConsoleSettings, overrides=[override], env={})
+
+
 def test_the_command_refuses_a_non_loopback_address():
     out = subprocess.run([sys.executable, "-m", "t2h", "console", "--set", 'console.host="0.0.0.0"'], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

@@ -10,7 +10,7 @@ from typing import ClassVar, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.config import Frozen, SensorIds, ServiceSettings
 
 LOOPBACK_NAMES = ("localhost",)
 
@@ -37,7 +37,7 @@ class ConsoleConfig(Frozen):
     allowed_origins: list[str] = Field(
         default_factory=list, description="other origins that may open the WebSocket, e.g. [\"http://lab-pc:8090\"] "
         "(default: only the page's own)")
-    sensors: list[str] = Field(default_factory=lambda: ["left", "right"], description="tactile sensors shown")
+    sensors: SensorIds = Field(default_factory=lambda: ["left", "right"], max_length=8, description="tactile sensors shown")
     image_input: Literal["raw", "jpeg"] = Field("raw", description="tactile stream shown: raw or jpeg")
     image_rate_hz: float = Field(4.0, gt=0, le=30, description="tactile and variation images pushed to the page [Hz]")
     state_rate_hz: float = Field(10.0, gt=0, le=30, description="state and plot pushed to the page [Hz]")
@@ -57,15 +57,6 @@ class ConsoleConfig(Frozen):
                                    "asking for it [s]")
     request_timeout_s: float = Field(3.0, gt=0, le=30, description="wait for the commander / autonomy reply [s]")
     calibrate_timeout_s: float = Field(30.0, gt=0, le=300, description="wait for the calibration result [s]")
-
-    @field_validator("sensors")
-    @classmethod
-    def _ids(cls, v: list[str]) -> list[str]:
-        from t2h.schemas.keys import check_id
-
-        if not v or len(set(v)) != len(v) or len(v) > 8:
-            raise ValueError("sensors must be 1..8 unique ids")
-        return [check_id(i, "sensor id") for i in v]
 
     @field_validator("allowed_hosts")
     @classmethod
