@@ -30,7 +30,7 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "[setup] installing$$missing (Debian packages for the tests)"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
-	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
+	  else echo "warning: missing Debian packages$$missing (franky-sim and console browser tests may fail): apt-get install$$missing"; fi; \
 	fi
 	@echo "[setup] installing T2H with the test, plotting, simulated-robot and console extras into $(VENV)"
 	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console]'
