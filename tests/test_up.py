@@ -30,11 +30,12 @@ def port_free(port: int) -> bool:
 
 
 def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
-    zport, qport = free_port(), free_port()
+    zport, qport, cport = free_port(), free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     log = open(tmp_path / "up.out", "w+")
     p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--router", endpoint,
-                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--logs", str(tmp_path / "logs")],
+                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--console-port", str(cport),
+                          "--logs", str(tmp_path / "logs")],
                          cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
     session = None
     try:
