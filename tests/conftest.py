@@ -11,6 +11,14 @@ from t2h.services.runtime.service import open_session
 from .util import free_port
 
 
+@pytest.fixture(autouse=True)
+def _state_dir(tmp_path, monkeypatch):
+    """Each test keeps service state (the stored calibration, paired headsets) in its own folder:
+    nothing leaks between tests or into the user's ~/.local/state (services and their children
+    resolve ``"auto"`` paths from XDG_STATE_HOME)."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+
+
 @pytest.fixture
 def router():
     """A Zenoh router listening on 127.0.0.1:<free port>; yields its endpoint string."""

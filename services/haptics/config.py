@@ -31,6 +31,20 @@ class HapticsConfig(Frozen):
         False, description="signal each autonomy slip event as a distinct pulse pattern (false = the paper)")
     slip_pattern_ms: float = Field(300.0, gt=0, le=5000, description="duration of the slip pattern [ms]")
     slip_pulse_ms: float = Field(60.0, gt=0, le=1000, description="on/off period of the slip pattern's pulses [ms]")
+    # ---- the calibration kept across restarts (store.py) and the guard against a pressed gel
+    calibration_store: str = Field(
+        "auto", description="file keeping the calibration across restarts: 'auto' = $XDG_STATE_HOME/t2h/"
+                            "calibration-<robot>-<instance>.npz, '' = keep nothing, else a path")
+    sensor_serials: dict[str, str] = Field(
+        default_factory=dict, description="sensor id -> device serial (e.g. DIGIT D20001), stored with the "
+                                          "calibration: a stored calibration of another device is refused")
+    calibration_guard: Literal["refuse", "flag", "off"] = Field(
+        "refuse", description="a calibration requested while the gripper holds something (robot state grasped, "
+                              "or contact p over guard_contact_p): refuse it, or run it flagged")
+    guard_contact_p: float = Field(0.02, gt=0, le=1, description="contact p above which a sensor counts as "
+                                                                 "pressed for the calibration guard [0,1]")
+    robot_state_max_age_ms: float = Field(
+        500.0, gt=0, description="an older robot state is not used by the calibration guard [ms]")
 
     @field_validator("sensors")
     @classmethod
@@ -40,6 +54,14 @@ class HapticsConfig(Frozen):
         if not v or len(set(v)) != len(v):
             raise ValueError("sensors must be a non-empty list of unique ids")
         return [check_id(i, "sensor id") for i in v]
+
+    @field_validator("sensor_serials")
+    @classmethod
+    def _serials(cls, v: dict[str, str]) -> dict[str, str]:
+        for sid, serial in v.items():
+            if len(serial) > 64:
+                raise ValueError(f"serial of {sid} is longer than 64 characters")
+        return v
 
 
 class HapticsSettings(ServiceSettings):

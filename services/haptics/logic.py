@@ -14,6 +14,13 @@ pattern's timing) are decided, and tested, without a bus.
   meanings: calibrating or never calibrated -> f = 0; a sensor without a frame for longer than
   ``frame_max_age_ms`` counts as p = 0 and is listed as stale; every sensor stale -> f = 0, state
   ``stale``; optionally, an autonomy slip event played as a distinct pulse pattern.
+- Restarts that keep the feel (:meth:`HapticsLogic.restore`, file format in :mod:`.store`): a stored
+  calibration is used at once (flag ``calibration:resumed``) and checked against each sensor's
+  first frame (another image size refuses it); ``calibrate_on_start`` then keeps it instead of
+  recalibrating a gel that may be pressed. The guard (:meth:`HapticsLogic.holding`): a calibration
+  requested while the robot reports a grasp, or while a sensor's contact p is over
+  ``guard_contact_p``, is refused (``calibration_guard = "refuse"``) or run and flagged
+  ``calibration:under_load`` (``"flag"``).
 """
 from __future__ import annotations
 
@@ -27,6 +34,7 @@ from t2h.schemas.messages import SensorCalibration
 from t2h.services.tactile.detector import Calibration, VariationDetector, authors_amplitude, feedback_amplitude
 
 from .config import HapticsConfig
+from .store import StoredCalibration, StoredSensor
 
 log = logging.getLogger("t2h.haptics")  # the service's logger: the logic's messages read as the service's
 
@@ -55,6 +63,8 @@ class SensorTrack:
     frames: int = 0
     shape_rejects: int = 0
     last_reject_ns: int | None = None
+    stored: bool = False  # the calibration in use was loaded from the store (not made by this process)
+    stored_unconfirmed: bool = False  # ... and no frame has confirmed its image size yet
 
 
 CalibrationState = Literal["uncalibrated", "calibrating", "calibrated", "failed"]
@@ -102,15 +112,24 @@ class Calibrator:
         self.message = "press B (or run `t2h calibrate`) with nothing touching the sensors"
         self.wanted_on_start = cfg.calibrate_on_start
         self.timeout_ns = round(cfg.calibration_timeout_s * 1e9)
+        self.under_load: str | None = None  # why the running / last calibration was made under load
 
-    def start(self, sensors: list[str], reason: str, now_ns: int) -> CalibrationEvent:
-        """Calibrate ``sensors`` (empty: all) from the next frames on."""
+    def start(self, sensors: list[str], reason: str, now_ns: int, holding: str | None = None) -> CalibrationEvent:
+        """Calibrate ``sensors`` (empty: all) from the next frames on. ``holding``: why the gripper
+        seems to hold something now (:meth:`HapticsLogic.holding`), None if it does not."""
         ids = [t.sensor_id for t in self.tracks]
         unknown = [s for s in sensors if s not in ids]
         if unknown:
             self.message = f"unknown sensors {unknown}; serving {ids}"
             log.warning("calibration request ignored: %s", self.message)
             return CalibrationEvent("rejected", "failed", finished=True)
+        if holding is not None and self.cfg.calibration_guard == "refuse":
+            # A reference taken on a pressed gel reads that contact as "nothing": f = 0 while holding.
+            self.message = (f"calibration refused ({reason}): {holding}; open the gripper, keep the sensors "
+                            "untouched and ask again (haptics.calibration_guard)")
+            log.warning(self.message)
+            return CalibrationEvent("rejected", "failed", finished=True)
+        self.under_load = holding if self.cfg.calibration_guard == "flag" else None
         targets = sensors or ids
         self.calibration_id += 1
         for t in self.tracks:
@@ -120,14 +139,24 @@ class Calibrator:
                 t.shape = None  # a recalibration adopts the size of the frames that arrive now
         self.state = "calibrating"
         self.message = f"calibration {self.calibration_id} ({reason}): keep the sensors untouched"
+        if self.under_load:
+            self.message += f"; WARNING: started while {self.under_load}"
+            log.warning("calibration %d started while %s (calibration_guard = flag)", self.calibration_id,
+                        self.under_load)
         log.info("calibration %d started for %s (%s)", self.calibration_id, targets, reason)
         return CalibrationEvent("started", "calibrating", finished=False)
 
-    def start_if_wanted(self, now_ns: int) -> CalibrationEvent | None:
-        """``calibrate_on_start``: start once every sensor has sent a frame (once)."""
+    def start_if_wanted(self, now_ns: int, holding: str | None = None) -> CalibrationEvent | None:
+        """``calibrate_on_start``: start once every sensor has sent a frame (once), unless a stored
+        calibration is in use (a restart mid-grasp must not recalibrate on the pressed gel)."""
         if self.wanted_on_start and all(t.last_frame_ns is not None for t in self.tracks):
             self.wanted_on_start = False
-            return self.start([], "calibrate_on_start", now_ns)
+            if all(t.detector is not None and t.stored for t in self.tracks):
+                self.message = (f"calibrate_on_start: kept the stored calibration {self.calibration_id} instead of "
+                                "recalibrating (the gel may be pressed); press B to recalibrate with nothing touching")
+                log.info(self.message)
+                return None
+            return self.start([], "calibrate_on_start", now_ns, holding)
         return None
 
     def step(self, now_ns: int) -> CalibrationEvent | None:
@@ -154,9 +183,12 @@ class Calibrator:
             t.detector = t.calibration.detector
             t.eta = t.detector.eta
             t.calibration = None
+            t.stored = t.stored_unconfirmed = False
         self.state = "calibrated" if all(t.detector is not None for t in self.tracks) else "uncalibrated"
         self.message = "calibrated: " + ", ".join(f"{t.sensor_id} eta={t.eta:.4f}" for t in self.tracks
                                                   if t.eta is not None)
+        if self.under_load:
+            self.message += f"; WARNING: made while {self.under_load}"
         log.info("calibration %d done: %s", self.calibration_id, self.message)
         return CalibrationEvent("done", self.state, finished=True)
 
@@ -205,12 +237,85 @@ class HapticsLogic:
         self.calibrator = Calibrator(cfg, list(self.tracks.values()))
         self.max_age_ns = ms_to_ns(cfg.frame_max_age_ms)
         self._slip_ns: int | None = None
+        self._robot: tuple[bool, int, int] | None = None  # (grasped, grasp_id, arrival ns) of the newest state
+        self.robot_max_age_ns = ms_to_ns(cfg.robot_state_max_age_ms)
+
+    # ---- the stored calibration and the guard ---------------------------------------------------
+    def restore(self, stored: StoredCalibration, where: str) -> str:
+        """Use a stored calibration (validated by :func:`.store.decode`) until a new one is made;
+        each sensor's first frame confirms its image size. Returns the message that says so."""
+        for sid, s in stored.sensors.items():
+            t = self.tracks[sid]
+            t.detector = s.detector(self.cfg.c, self.cfg.compat)
+            t.eta = s.eta
+            t.shape = s.shape
+            t.stored = t.stored_unconfirmed = True
+        cal = self.calibrator
+        cal.calibration_id = max(cal.calibration_id, stored.calibration_id)
+        cal.state = "calibrated" if all(t.detector is not None for t in self.tracks.values()) else "uncalibrated"
+        cal.message = (f"resumed the stored calibration {stored.calibration_id} from {where}: "
+                       + ", ".join(f"{s.sensor_id} eta={s.eta:.4f}" for s in stored.sensors.values())
+                       + "; press B to recalibrate with nothing touching")
+        log.info(cal.message)
+        return cal.message
+
+    def stored_sensors(self) -> list[StoredSensor]:
+        """The calibrations to store (every sensor that has one)."""
+        out = []
+        for t in self.tracks.values():
+            d = t.detector
+            if d is not None and d.rsum is not None and d.eta is not None:
+                out.append(StoredSensor(t.sensor_id, self.cfg.sensor_serials.get(t.sensor_id, ""),
+                                        tuple(d.rsum.shape), d.n, d.eta, d.rsum))
+        return out
+
+    def _confirm_stored(self, t: SensorTrack, shape: tuple) -> None:
+        t.stored_unconfirmed = False
+        if shape == t.shape:
+            return
+        cal = self.calibrator
+        cal.message = (f"stored calibration of {t.sensor_id} refused: made on {t.shape} frames, the sensor sends "
+                       f"{shape}; recalibrate (press B with nothing touching)")
+        log.error(cal.message)
+        t.detector, t.eta, t.shape, t.stored = None, None, None, False
+        if cal.state == "calibrated":
+            cal.state = "uncalibrated"
+
+    def on_robot_state(self, grasped: bool, grasp_id: int, now_ns: int) -> None:
+        """The commander's newest robot state (for the calibration guard)."""
+        self._robot = (bool(grasped), int(grasp_id), now_ns)
+
+    def holding(self, now_ns: int) -> str | None:
+        """Why the gripper seems to hold something now (a fresh robot state says grasped, or a
+        sensor's fresh contact p is over ``guard_contact_p``), None if nothing says so. Without a
+        fresh robot state and without a calibration there is nothing to go by: None."""
+        if self.cfg.calibration_guard == "off":
+            return None
+        r = self._robot
+        if r is not None and r[0] and now_ns - r[2] <= self.robot_max_age_ns:
+            return f"the robot reports a grasp (grasp {r[1]})"
+        pressed = [f"{t.sensor_id} p={t.p:.3f}" for t in self.tracks.values()
+                   if t.detector is not None and t.calibration is None and self.fresh(t, now_ns)
+                   and t.p > self.cfg.guard_contact_p]
+        if pressed:
+            return f"contact on {', '.join(pressed)} (over {self.cfg.guard_contact_p:g})"
+        return None
+
+    def start_calibration(self, sensors: list[str], reason: str, now_ns: int) -> CalibrationEvent:
+        """A calibration request, through the guard."""
+        return self.calibrator.start(sensors, reason, now_ns, self.holding(now_ns))
+
+    def start_if_wanted(self, now_ns: int) -> CalibrationEvent | None:
+        """``calibrate_on_start``, through the guard (and not over a stored calibration)."""
+        return self.calibrator.start_if_wanted(now_ns, self.holding(now_ns))
 
     # ---- inputs -------------------------------------------------------------------------------
     def on_frame(self, sensor_id: str, image: np.ndarray, stamp_ns: int, now_ns: int) -> FrameUse:
         """One decoded frame of a sensor: ``stamp_ns`` its acquisition stamp (epoch ns), ``now_ns``
         when it arrived (monotonic ns)."""
         t = self.tracks[sensor_id]
+        if t.stored_unconfirmed:
+            self._confirm_stored(t, image.shape)
         if t.shape is not None and image.shape != t.shape:
             # Not the frames this sensor was calibrated on (a second sensor process at another
             # resolution, a stray publisher): rejected and counted; the calibration stays, and if
@@ -289,10 +394,15 @@ class HapticsLogic:
                         p=min(1.0, p), state=state, pattern=pattern, frame_stamps_ns=used, stale_sensors=stale)
 
     def flags(self, now_ns: int) -> list[str]:
-        """Health flags: ``calibration:<state>``, ``<id>:no_frames``, ``<id>:stale``, ``<id>:wrong_shape``."""
+        """Health flags: ``calibration:<state>``, ``calibration:resumed`` (a stored calibration is in use),
+        ``calibration:under_load`` (made while holding, guard ``flag``), ``<id>:no_frames``, ``<id>:stale``, ``<id>:wrong_shape``."""
         flags = []
         if self.calibrator.state in ("uncalibrated", "failed"):
             flags.append(f"calibration:{self.calibrator.state}")
+        if any(t.stored for t in self.tracks.values()):
+            flags.append("calibration:resumed")
+        if self.calibrator.under_load and self.calibrator.state in ("calibrating", "calibrated"):
+            flags.append("calibration:under_load")
         for t in self.tracks.values():
             if t.last_frame_ns is None:
                 flags.append(f"{t.sensor_id}:no_frames")

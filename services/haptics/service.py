@@ -9,6 +9,11 @@ slip events. Outputs: the haptic feedback (on every processed frame, and at ``id
 no frames come so the controller is told to stop), per-sensor contact, calibration status (on
 every change, at most ``status_rate_hz`` while calibrating, and once a second for late joiners).
 
+Restarts: the calibration is stored after every finished calibration and loaded at start
+(:mod:`.store`, rules in :mod:`.logic`); a resumed calibration is said in the log, the calibration
+status message and the health flag ``calibration:resumed``. The commander's robot state feeds the
+calibration guard (no calibration while the gripper holds something).
+
 Safe meanings: before the first calibration and while calibrating, f = 0 (state says why); a
 sensor whose frames are stale counts as p = 0 and is listed in ``stale_sensors``; when every sensor
 is stale, f = 0 with state ``stale``.
@@ -24,6 +29,7 @@ from t2h.schemas.messages import (
     CalibrationRequest,
     CalibrationStatus,
     HapticFeedback,
+    RobotState,
     SensorContact,
     SlipEvent,
     TactileFrame,
@@ -32,6 +38,7 @@ from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.images import frame_to_array
 from t2h.services.runtime.service import Service
 
+from . import store
 from .config import HapticsSettings
 from .logic import CalibrationEvent, CalibrationState, HapticsLogic
 
@@ -57,6 +64,42 @@ class HapticsService(Service):
         self._last_status_wall = 0.0
         self.feedback_count = 0
         self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
+        self.robot_in = self.subscribe(keys.robot_state(self.robot), RobotState, keys.STATE,
+                                       cfg.robot_state_max_age_ms / 1000.0)
+        self.store_path = store.store_path(cfg, self.robot, self.instance)
+        self.store_errors = 0
+        self._restore()
+
+    # ---- the stored calibration ---------------------------------------------------------------
+    def _restore(self) -> None:
+        if self.store_path is None:
+            return
+        try:
+            stored = store.load(self.store_path, self.cfg, self.robot)
+        except store.StoreError as exc:
+            self.store_errors += 1
+            self.log.error("stored calibration %s not used: %s", self.store_path, exc)
+            self.logic.calibrator.message = f"stored calibration not used: {exc}"[:500]
+            return
+        if stored is None:
+            self.log.info("no stored calibration at %s yet", self.store_path)
+            return
+        self.logic.restore(stored, str(self.store_path))
+        self.publish_status(force=True)
+
+    def _save(self) -> None:
+        if self.store_path is None:
+            return
+        sensors = self.logic.stored_sensors()
+        if not sensors:
+            return
+        try:
+            store.save(self.store_path, store.encode(self.cfg, self.robot, self.logic.calibrator.calibration_id,
+                                                     sensors))
+            self.log.info("calibration %d stored in %s", self.logic.calibrator.calibration_id, self.store_path)
+        except OSError as exc:  # a full or read-only disk must not stop the feedback
+            self.store_errors += 1
+            self.log.error("could not store the calibration in %s: %s", self.store_path, exc)
 
     def now_ns(self, wall: float | None = None) -> int:
         """The logic's time (:meth:`Clock.monotonic_ns`), now or at a ``time.monotonic()`` reading."""
@@ -70,6 +113,8 @@ class HapticsService(Service):
             self.publish_status()
             return
         self.publish_status(force=True, state=None if ev.kind in ("started", "done") else ev.state)
+        if ev.kind == "done":
+            self._save()
         if ev.finished:
             self.finish_queries(ev.state)
 
@@ -97,8 +142,8 @@ class HapticsService(Service):
             reason = (req.msg.reason if req.msg is not None else "") or ("query" if req.is_query else "request")
             if req.is_query:
                 self.pending_queries.append(req)  # answered when this calibration has finished
-            self.on_calibration(self.logic.calibrator.start(sensors, reason, self.now_ns()))
-        self.on_calibration(self.logic.calibrator.start_if_wanted(self.now_ns()))
+            self.on_calibration(self.logic.start_calibration(sensors, reason, self.now_ns()))
+        self.on_calibration(self.logic.start_if_wanted(self.now_ns()))
 
     # ---- frames -------------------------------------------------------------------------------
     def process_frames(self) -> bool:
@@ -131,6 +176,8 @@ class HapticsService(Service):
         idle = 1.0 / self.cfg.idle_rate_hz
         next_status = 0.0
         while not self.wait(idle):
+            for rec in self.robot_in.take():
+                self.logic.on_robot_state(rec.msg.grasped, rec.msg.grasp_id, self.now_ns(rec.recv_wall))
             self.handle_requests()
             if self.slips is not None and self.slips.take():
                 self.logic.on_slip(self.now_ns())
@@ -152,7 +199,7 @@ class HapticsService(Service):
         self.finish_queries("failed" if state == "calibrating" else state)
 
     def health_extra(self):
-        c = {"feedback_out": self.feedback_count}
+        c = {"feedback_out": self.feedback_count, "calibration_store_errors": self.store_errors}
         for t in self.logic.tracks.values():
             c[f"{t.sensor_id}_frames"] = t.frames
             c[f"{t.sensor_id}_shape_rejects"] = t.shape_rejects
