@@ -113,6 +113,9 @@ CALIBRATE = KeySpec("ctl/haptics/calibrate", m.CalibrationRequest, "any (command
 CONTROLLER_STATE = KeySpec("operator/{hand}/controller", m.ControllerState, "quest-bridge / script-operator / "
                            "sim-operator", CONTROL, "robot frame, at the app's rate",
                            readers={"commander": CONTROL_FIFO})
+BRIDGE_ADMIN = KeySpec("ctl/quest_bridge/admin", m.BridgeRequest, "operator tools (`t2h quest-bridge pair`, "
+                       "`takeover`, `status`), the console", REQUEST,
+                       "subscriber and queryable; the query replies with a BridgeStatus")
 ROBOT_STATE = KeySpec("robot/state", m.RobotState, "commander", STATE, ">= 100 Hz")
 ROBOT_COMMAND = KeySpec("robot/command", m.OperatorCommand, "commander", STATE, "command actually applied")
 GRASP_TIGHTEN = KeySpec("ctl/robot/tighten", m.GraspTighten, "autonomy", REQUEST, "one per slip")
@@ -129,7 +132,7 @@ ALIVE = KeySpec("alive/{service}/{instance}", None, "every service", HEALTH, "li
 
 KEY_TABLE: tuple[KeySpec, ...] = (
     TACTILE_FRAME, TACTILE_JPEG, TACTILE_CONTACT, HAPTIC_FEEDBACK, CALIBRATION_STATUS, CALIBRATE, CONTROLLER_STATE,
-    ROBOT_STATE, ROBOT_COMMAND, GRASP_TIGHTEN, ESTOP, AUTONOMY_ENABLE, AUTONOMY_STATE, SLIP_EVENT, SIM_CONTACT,
+    BRIDGE_ADMIN, ROBOT_STATE, ROBOT_COMMAND, GRASP_TIGHTEN, ESTOP, AUTONOMY_ENABLE, AUTONOMY_STATE, SLIP_EVENT, SIM_CONTACT,
     SIM_OBJECT, HEALTH_KEY, ALIVE,
 )
 
@@ -168,6 +171,11 @@ def controller_state(robot: str, hand: str) -> str:
     if hand not in ("left", "right"):
         raise ValueError(f"hand {hand!r} must be 'left' or 'right'")
     return CONTROLLER_STATE.key(robot, hand=hand)
+
+
+def bridge_admin(robot: str) -> str:
+    """The quest bridge's admin requests (pairing, takeover, status): a subscriber *and* a queryable."""
+    return BRIDGE_ADMIN.key(robot)
 
 
 def robot_state(robot: str) -> str:

@@ -192,6 +192,60 @@ class ControllerState(Message):
                          "takes the controls (the commander then requires the deadman to be pressed again)")
 
 
+class BridgeRequest(Message):
+    """The operator's say over the headset port (``t2h quest-bridge pair`` / ``takeover`` / ``status``,
+    the console): pair or unpair a headset address, hand the controls to a connection."""
+
+    SCHEMA = "t2h.BridgeRequest"
+    VERSION = 1
+
+    header: Header
+    action: Literal["status", "pair", "unpair", "takeover"] = "status"
+    address: str = Field(default="", max_length=64, description="pair/unpair: the headset's IP address; "
+                         "takeover: the address whose newest streaming connection takes the controls")
+    connection: int = Field(default=0, ge=0, description="takeover: this connection (0: by address)")
+
+
+class BridgeConnection(pydantic.BaseModel):
+    """One app connection as the bridge sees it."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    connection: int = Field(ge=0, description="connection id (ControllerState.session when it drives)")
+    peer: str = Field(max_length=80, description="address:port")
+    app: str = Field(default="", max_length=64)
+    registered: bool = False
+    streaming: bool = False
+    streamed_ms: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
+    owner: bool = False
+
+
+class PairingRequest(pydantic.BaseModel):
+    """An unknown headset address that tried to connect and waits for the operator to pair it."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    address: str = Field(max_length=64)
+    attempts: int = Field(ge=1)
+    first_seen_s_ago: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    last_seen_s_ago: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+
+
+class BridgeStatus(Message):
+    """The bridge's answer to a :class:`BridgeRequest`: what it did, and who is connected / asks in."""
+
+    SCHEMA = "t2h.BridgeStatus"
+    VERSION = 1
+
+    header: Header
+    ok: bool = True
+    message: str = Field(default="", max_length=500)
+    connections: list[BridgeConnection] = Field(default_factory=list, max_length=256)
+    pending: list[PairingRequest] = Field(default_factory=list, max_length=64)
+    paired: list[str] = Field(default_factory=list, max_length=256)
+    allow: list[str] = Field(default_factory=list, max_length=258, description="allowed without pairing")
+
+
 class OperatorCommand(Message):
     """The teleoperation mapping's output (twist + gripper intent) towards the commander."""
 
@@ -331,6 +385,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Health,
     SimContact,
     ControllerState,
+    BridgeRequest,
+    BridgeStatus,
     OperatorCommand,
     GraspTighten,
     EStop,

@@ -172,7 +172,9 @@ def test_controller_state_per_hand_with_the_axis_map_at_the_apps_rate(bridges, s
     health = []
     hsub = zsession.declare_subscriber(keys.health(ROBOT, "quest_bridge", "quest_bridge"),
                                        lambda s: health.append(decode(s.payload.to_bytes(), Health)))
-    b = bridges("health_rate_hz=10")
+    # claim_after_ms = 0: the app drives from its first sample, so every sample is published (the
+    # claim rule itself: test_quest_access_logic, test_quest_access)
+    b = bridges("health_rate_hz=10", "quest_bridge.claim_after_ms=0")
     c = b.client()
     c.set_inputs("right", lower=True, upper=False, stick=(0.5, -0.25), index=0.75, middle=0.0)
     c.set_twist("right", (0.01, 0.02, 0.03), (0.1, 0.2, 0.3))
@@ -243,7 +245,7 @@ def test_bad_samples_are_dropped_and_the_bridge_carries_on(bridges, states, tmp_
                what="both logged")
 
 
-def test_newest_app_owns_the_controls(bridges, states):
+def test_the_first_streaming_app_keeps_the_controls_until_it_leaves(bridges, states):
     b = bridges()
     first = b.client(hands=("right",))
     first.set_inputs("right", index=0.25)
@@ -252,20 +254,20 @@ def test_newest_app_owns_the_controls(bridges, states):
     newer = b.client(hands=("right",))
     newer.set_inputs("right", index=0.75)
     newer.start_stream(72.0)
-    wait_until(lambda: [m for _, m in states["right"].items if m.index_trigger == 0.75], WAIT, what="newer app")
     t = time.monotonic()
-    window = wait_until(lambda: len(states["right"].since(t)) >= 60 and states["right"].since(t), WAIT,
-                        what="a window of states")
-    assert {m.index_trigger for m in window} == {0.75}, "only the newest app drives"
-    first_session = {m.session for _, m in states["right"].items if m.index_trigger == 0.25}
-    assert len(first_session) == 1 and {m.session for m in window}.isdisjoint(first_session)  # a new session id
-    newer.close()
-    wait_until(lambda: [m for m in states["right"].since(time.monotonic() - 0.2) if m.index_trigger == 0.25], WAIT,
-               what="the first app takes over when the newest leaves")
+    wait_until(lambda: newer.ticks >= 144, WAIT, what="two seconds of the newer app's stream")
+    window = states["right"].since(t)
+    assert len(window) >= 60 and {m.index_trigger for m in window} == {0.25}, "the newer app never drives"
+    first_session = {m.session for _, m in states["right"].items}
+    assert len(first_session) == 1
+    first.close()
+    wait_until(lambda: [m for m in states["right"].since(time.monotonic() - 0.2) if m.index_trigger == 0.75], WAIT,
+               what="the newer app takes over when the first leaves")
     t = time.monotonic()
     window = wait_until(lambda: len(states["right"].since(t)) >= 30 and states["right"].since(t), WAIT,
                         what="a window of states")
-    assert {m.index_trigger for m in window} == {0.25}
+    assert {m.index_trigger for m in window} == {0.75}
+    assert {m.session for m in window}.isdisjoint(first_session)  # a new session id: deadman again
 
 
 def test_paper_app_first_ownership_custom_axis_map_and_haptic_hand_from_the_message(bridges, states, haptics):

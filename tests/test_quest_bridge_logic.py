@@ -172,16 +172,16 @@ def test_core_axis_maps_ownership_and_haptic_targets():
             parse_axes(bad)
 
     core = BridgeCore(ownership="all", haptics_to="owner", refresh_period_ms=500.0, feedback_max_age_ms=1000.0,
-                      require_haptics_alive=False)
+                      require_haptics_alive=False, claim_after_ms=0.0, owner_timeout_ms=5000.0)
     for cid in (1, 2, 3):
         core.add_client(cid, f"peer{cid}")
-    assert core.update(1, "quest2ros", [HandUpdate("right", index_trigger=2.0)])[0]["index_trigger"] == 1.0
-    core.update(2, "quest2ros", [HandUpdate("right", button_a=True)])
+    assert core.update(1, "quest2ros", [HandUpdate("right", index_trigger=2.0)], 0)[0]["index_trigger"] == 1.0
+    core.update(2, "quest2ros", [HandUpdate("right", button_a=True)], 0)
     assert core.owners == (1, 2)  # client 3 never sent controls
     with pytest.raises(SampleError):
-        core.update(1, "quest2ros", [HandUpdate("right", linear=(0.0, math.nan, 0.0))])
+        core.update(1, "quest2ros", [HandUpdate("right", linear=(0.0, math.nan, 0.0))], 0)
     with pytest.raises(SampleError):
-        core.update(1, "quest2ros", [HandUpdate("right", orientation=(0.0, 0.0, 0.0, 0.0))])
+        core.update(1, "quest2ros", [HandUpdate("right", orientation=(0.0, 0.0, 0.0, 0.0))], 0)
     # haptics only to owners: client 3 (not an owner) gets one zero, then nothing
     for cid in (1, 2, 3):
         core.add_sink(cid, RIGHT, 0)

@@ -384,12 +384,17 @@ def test_connections_over_the_limit_are_refused_others_unaffected(clients):
     try:
         events = Events(server)
         a = connect(server, clients, hands=("right",))
-        connect(server, clients, hands=("right",))
+        b = connect(server, clients, hands=("right",))
         events.wait(Connected, 2)
-        events.wait(Registered, 8)  # both have spoken: neither can be evicted
+        events.wait(Registered, 8)
+        a.send_inputs("right", index=0.5)
+        b.send_inputs("right", index=0.5)
+        events.wait(Data, 2)  # both stream: neither can be evicted
         s = socket.create_connection(("127.0.0.1", server.port), timeout=WAIT)
-        assert closed_by_server(s)
-        s.close()
+        try:
+            assert closed_by_server(s)
+        finally:
+            s.close()
         assert server.counters.get("refused") == 1
         conn_a = events.of(Connected)[0].conn
         a.send_inputs("right", index=1.0)

@@ -93,4 +93,5 @@ def make_core(cfg: QuestBridgeConfig) -> BridgeCore:
         axis_maps={QUEST2ROS: cfg.q2r_axis_map.axis_map(), PAPER_APP: cfg.axis_map.axis_map()},
         default_axis_map=cfg.axis_map.axis_map(), ownership=cfg.ownership, haptic_hand=cfg.hand,
         haptics_to=cfg.haptics_to, refresh_period_ms=cfg.refresh_period_ms,
-        feedback_max_age_ms=cfg.feedback_max_age_ms, require_haptics_alive=cfg.require_haptics_alive)
+        feedback_max_age_ms=cfg.feedback_max_age_ms, require_haptics_alive=cfg.require_haptics_alive,
+        claim_after_ms=cfg.claim_after_ms, stream_gap_ms=cfg.stream_gap_ms, owner_timeout_ms=cfg.owner_timeout_ms)

@@ -7,8 +7,16 @@ time in integer nanoseconds, so the bounds below hold exactly on a test's fake c
    turns what an app sends into :class:`HandUpdate` s: partial values of one hand in the app's own
    frame. The core merges the latest values per client and hand, converts velocities (and the pose)
    to the robot frame with the client's :class:`AxisMap`, and returns the fields of a
-   ``ControllerState`` to publish, but only for the client(s) that own the controls
-   (``ownership``: ``newest`` connected controller, ``first`` connected, or ``all``).
+   ``ControllerState`` to publish, but only for the client that owns the controls.
+
+   Ownership (``ownership = "first"``): a client becomes the controller only after it has streamed
+   valid input for ``claim_after_ms`` (a run of velocity/button samples with no gap over
+   ``stream_gap_ms``; a NaN/inf sample restarts the run); registering a topic, keepalives or poses
+   alone never give the controls. The controller keeps them while it is present (a valid sample
+   within ``owner_timeout_ms``) and connected; another client takes over only when it is gone, or
+   by an explicit :meth:`BridgeCore.takeover` (the operator's command). ``"all"``: every client
+   that has streamed for ``claim_after_ms`` drives (experiments with two apps; not for a lab
+   network).
 
 2. Haptics in. The core keeps the latest feedback value and decides what each haptic sink (one
    topic of one client: a per-hand sink, or a sink that carries the hand in the message) must
@@ -28,7 +36,7 @@ from typing import Hashable, Iterable, Literal, Sequence
 
 Hand = Literal["left", "right"]
 HANDS: tuple[Hand, Hand] = ("left", "right")
-Ownership = Literal["newest", "first", "all"]
+Ownership = Literal["first", "all"]
 
 #: The authors' Unity -> robot map: lin = (-x, -z, y), ang = (eul_y, -eul_z, -eul_x).
 AUTHORS_LINEAR: tuple[str, str, str] = ("-x", "-z", "y")
@@ -222,7 +230,11 @@ class _Client:
     order: int
     label: str = ""
     app: str = ""
-    controls: bool = False
+    registered: bool = False  # registered a controller topic (``__publish``): an app, not yet a controller
+    connected_ns: int = 0
+    stream_start_ns: int | None = None  # start of the current run of valid input (None: no run)
+    last_valid_ns: int | None = None  # newest valid input sample
+    valid_samples: int = 0
     hands: dict[str, _HandState] = field(default_factory=dict)
     sinks: dict[Hashable, HapticSink] = field(default_factory=dict)
 
@@ -231,11 +243,14 @@ class BridgeCore:
     """Clients, ownership, controller-state merging and the haptic schedule. Not thread-safe: one loop."""
 
     def __init__(self, *, axis_maps: dict[str, AxisMap] | None = None, default_axis_map: AxisMap | None = None,
-                 ownership: Ownership = "newest", haptic_hand: Literal["left", "right", "message"] = "right",
+                 ownership: Ownership = "first", haptic_hand: Literal["left", "right", "message"] = "right",
                  haptics_to: Literal["all", "owner"] = "all", refresh_period_ms: float = 400.0,
-                 feedback_max_age_ms: float = 250.0, require_haptics_alive: bool = True):
-        if ownership not in ("newest", "first", "all"):
-            raise ValueError(f"ownership {ownership!r} must be newest, first or all")
+                 feedback_max_age_ms: float = 250.0, require_haptics_alive: bool = True,
+                 claim_after_ms: float = 500.0, stream_gap_ms: float = 250.0, owner_timeout_ms: float = 1000.0):
+        if ownership not in ("first", "all"):
+            raise ValueError(f"ownership {ownership!r} must be first or all")
+        if not (claim_after_ms >= 0 and stream_gap_ms > 0 and owner_timeout_ms > 0):
+            raise ValueError("claim_after_ms must be >= 0, stream_gap_ms and owner_timeout_ms > 0")
         if haptic_hand not in ("left", "right", "message"):
             raise ValueError(f"haptic hand {haptic_hand!r} must be left, right or message")
         if haptics_to not in ("all", "owner"):
@@ -251,6 +266,10 @@ class BridgeCore:
         self.refresh_period_ns = ms_to_ns(refresh_period_ms)
         self.feedback_max_age_ns = ms_to_ns(feedback_max_age_ms)
         self.require_haptics_alive = require_haptics_alive
+        self.claim_after_ns = ms_to_ns(claim_after_ms)
+        self.stream_gap_ns = ms_to_ns(stream_gap_ms)
+        self.owner_timeout_ns = ms_to_ns(owner_timeout_ms)
+        self._now_ns = 0  # the newest time a caller passed (for calls that have none)
         self._clients: dict[Hashable, _Client] = {}
         self._order = 0
         self._owners: tuple[Hashable, ...] = ()
@@ -264,40 +283,75 @@ class BridgeCore:
         self.sends = 0
 
     # ---- clients and ownership --------------------------------------------------------------
-    def add_client(self, client: Hashable, label: str = "") -> None:
-        self._order += 1
-        self._clients[client] = _Client(client, self._order, label)
+    def _at(self, now_ns: int | None) -> int:
+        """``now_ns`` (remembered), or the newest time seen when a caller has none."""
+        if now_ns is None:
+            return self._now_ns
+        self._now_ns = max(self._now_ns, now_ns)
+        return now_ns
 
-    def remove_client(self, client: Hashable) -> None:
+    def add_client(self, client: Hashable, label: str = "", now_ns: int | None = None) -> None:
+        self._order += 1
+        self._clients[client] = _Client(client, self._order, label, connected_ns=self._at(now_ns))
+
+    def remove_client(self, client: Hashable, now_ns: int | None = None) -> None:
         c = self._clients.pop(client, None)
         if c is None:
             return
         for key in c.sinks:
             self._last.pop((client, key), None)
-        self._recompute_owners()
+        self._recompute_owners(self._at(now_ns))
 
     def set_controller(self, client: Hashable, app: str) -> None:
-        """Mark a client as a source of controls (it registered, or sent, controller data)."""
+        """A client registered a controller topic of ``app``: it is an app, but not a controller
+        until it streams (see the module docstring)."""
         c = self._clients.get(client)
         if c is None:
             return
         if app and not c.app:
             c.app = app
-        if not c.controls:
-            c.controls = True
-            self._recompute_owners()
+        c.registered = True
 
-    def _recompute_owners(self) -> None:
-        ctl = sorted((c for c in self._clients.values() if c.controls), key=lambda c: c.order)
-        if not ctl:
-            owners: tuple = ()
-        elif self.ownership == "newest":
-            owners = (ctl[-1].id,)
-        elif self.ownership == "first":
-            owners = (ctl[0].id,)
+    def streaming(self, client: Hashable, now_ns: int) -> bool:
+        """The client sent a valid input sample within ``stream_gap_ms``."""
+        c = self._clients.get(client)
+        return c is not None and c.last_valid_ns is not None and now_ns - c.last_valid_ns <= self.stream_gap_ns
+
+    def _eligible(self, c: _Client, now_ns: int) -> bool:
+        return (c.stream_start_ns is not None and self.streaming(c.id, now_ns)
+                and now_ns - c.stream_start_ns >= self.claim_after_ns)
+
+    def _present(self, c: _Client, now_ns: int) -> bool:
+        return c.last_valid_ns is not None and now_ns - c.last_valid_ns <= self.owner_timeout_ns
+
+    def _recompute_owners(self, now_ns: int) -> None:
+        kept = [o for o in self._owners if o in self._clients and self._present(self._clients[o], now_ns)]
+        eligible = sorted((c for c in self._clients.values() if self._eligible(c, now_ns)),
+                          key=lambda c: (c.stream_start_ns, c.order))
+        if self.ownership == "first":
+            owners: tuple = (kept[0],) if kept else ((eligible[0].id,) if eligible else ())
         else:
-            owners = tuple(c.id for c in ctl)
+            ids = set(kept) | {c.id for c in eligible}
+            owners = tuple(sorted(ids, key=lambda i: self._clients[i].order))
         self._owners = owners
+
+    def takeover(self, client: Hashable, now_ns: int) -> tuple[bool, str]:
+        """The operator's explicit command: ``client`` takes the controls now, if it is streaming
+        valid input (it need not have streamed for ``claim_after_ms``: the operator vouches for it)."""
+        now_ns = self._at(now_ns)
+        c = self._clients.get(client)
+        if c is None:
+            return False, f"no connection {client}"
+        if self.ownership == "all":
+            return False, "ownership is 'all': every streaming app drives already"
+        if not self.streaming(client, now_ns):
+            return False, f"connection {client} {self.label(client)} is not streaming valid input"
+        before = self._owners
+        if before == (client,):
+            return True, f"connection {client} {self.label(client)} has the controls already"
+        self._owners = (client,)
+        was = f" from connection {before[0]}" if before else ""
+        return True, f"connection {client} {self.label(client)} took the controls{was}"
 
     @property
     def owners(self) -> tuple[Hashable, ...]:
@@ -311,18 +365,44 @@ class BridgeCore:
         c = self._clients.get(client)
         return "" if c is None else f"{c.label} ({c.app or 'unknown app'})"
 
-    def update(self, client: Hashable, app: str, updates: Iterable[HandUpdate]) -> list[dict]:
-        """Merge a sample; return the ``ControllerState`` fields to publish (empty unless ``client`` owns).
+    def connections(self, now_ns: int) -> list[dict]:
+        """What the operator's status shows per client (``BridgeConnection`` fields)."""
+        out = []
+        for c in self._clients.values():
+            streamed = 0.0
+            if c.stream_start_ns is not None and self.streaming(c.id, now_ns):
+                streamed = (now_ns - c.stream_start_ns) / 1e6
+            out.append({"connection": _session_id(c.id), "peer": c.label[:80], "app": c.app[:64],
+                        "registered": c.registered, "streaming": self.streaming(c.id, now_ns),
+                        "streamed_ms": round(streamed, 3), "owner": c.id in self._owners})
+        return out
 
-        Raises :class:`SampleError` (nothing merged) if any value is not finite.
+    def update(self, client: Hashable, app: str, updates: Iterable[HandUpdate], now_ns: int) -> list[dict]:
+        """Merge a sample that arrived at ``now_ns``; return the ``ControllerState`` fields to publish
+        (empty unless ``client`` owns the controls, which this sample may have just won).
+
+        Raises :class:`SampleError` (nothing merged; the client's run of valid input restarts) if
+        any value is not finite.
         """
+        now_ns = self._at(now_ns)
         c = self._clients.get(client)
         if c is None:
             return []
         updates = list(updates)
-        for u in updates:
-            u.check()
-        self.set_controller(client, app)
+        try:
+            for u in updates:
+                u.check()
+        except SampleError:
+            c.stream_start_ns = None
+            raise
+        if app and not c.app:
+            c.app = app
+        if any(u.publish for u in updates):
+            if c.stream_start_ns is None or c.last_valid_ns is None or now_ns - c.last_valid_ns > self.stream_gap_ns:
+                c.stream_start_ns = now_ns
+            c.last_valid_ns = now_ns
+            c.valid_samples += 1
+        self._recompute_owners(now_ns)
         amap = self.axis_maps.get(app, self.default_axis_map)
         out = []
         for u in updates:
@@ -373,17 +453,24 @@ class BridgeCore:
         return self._feedback_ns is not None and now_ns - self._feedback_ns <= self.feedback_max_age_ns
 
     def poll(self, now_ns: int) -> list[HapticSend]:
-        """Call often: refresh when due, and zero at once when the feedback goes stale."""
+        """Call often: refresh when due, and zero at once when the feedback goes stale; an owner
+        that has gone silent for ``owner_timeout_ms`` loses the controls here."""
+        self._recompute_owners(self._at(now_ns))
         due = self._last_refresh_ns is None or now_ns - self._last_refresh_ns >= self.refresh_period_ns
         return self._round(now_ns, force=due)
 
     def next_due_ns(self, now_ns: int) -> int:
-        """The next time :meth:`poll` has something to do: a refresh, or fresh feedback going stale."""
+        """The next time :meth:`poll` has something to do: a refresh, fresh feedback going stale, an
+        owner's silence reaching ``owner_timeout_ms``."""
         if self._last_refresh_ns is None:
             return now_ns
         due = self._last_refresh_ns + self.refresh_period_ns
         if self.feedback_fresh(now_ns):
             due = min(due, self._feedback_ns + self.feedback_max_age_ns + 1)
+        for o in self._owners:
+            c = self._clients.get(o)
+            if c is not None and c.last_valid_ns is not None:
+                due = min(due, c.last_valid_ns + self.owner_timeout_ns + 1)
         return max(now_ns, due)
 
     def stop_all(self) -> list[HapticSend]:

@@ -23,10 +23,15 @@ is buffered), a destination that is not UTF-8, malformed JSON in a command, a pa
 size for its registered type, too many registrations, a peer that stalls mid-frame for
 ``frame_timeout_s`` or stays silent for ``idle_timeout_s`` (the app sends keepalives when idle),
 or one that does not read what we send: that connection is closed and logged (rate-limited), the
-server keeps serving the others and accepting new connections. At the connection limit, the oldest
-connection that never sent a single frame is closed to admit the newcomer (the apps send a
-keepalive as soon as they connect), so a few mute sockets cannot lock the headset out. Memory is
-bounded: at most
+server keeps serving the others and accepting new connections.
+
+Who gets in: an ``admit`` callback (the bridge's :class:`~.access.AccessPolicy`) decides by the
+peer's address before anything else; a refused peer gets the handshake and an ``__error`` saying
+why (shown in the app's log), then the connection is closed and holds no slot. At the connection
+limit, a newcomer is admitted by closing the connection that looks least like a working app
+(:func:`~.access.pick_eviction`: never one that streams data on a topic it registered, nor the
+controller, which the bridge marks with :meth:`RosTcpServer.protect`), so sockets that only send
+keepalives cannot lock the headset out. Memory is bounded: at most
 ``max_connections`` connections, each buffering at most one frame in and
 ``max_send_buffer_bytes`` out; when the consumer does not drain the events the server stops
 reading sockets (TCP flow control pushes back on the apps) instead of growing a queue.
@@ -52,10 +57,14 @@ from typing import Any, Callable, Union
 from t2h.services.runtime.stats import Counters
 
 from . import ros1
+from .access import SlotView, pick_eviction
 
 PROTOCOL_VERSION = "v0.7.0"
 #: A keepalive: empty destination, empty payload.
 KEEPALIVE = b"\x00" * 8
+
+#: An I/O pass (everything but the wait in select) longer than this counts as slow [s].
+SLOW_CYCLE_S = 0.05
 
 _U32 = struct.Struct("<I")
 _log = logging.getLogger("t2h.quest-bridge.rostcp")
@@ -206,6 +215,7 @@ class ServerConfig:
     idle_timeout_s: float = 30.0  # nothing received for this long closes the connection [s]; 0 = never
     max_send_buffer_bytes: int = 256 * 1024  # per connection; over it the peer is not reading: close
     max_pending_events: int = 4096  # stop reading sockets while this many events wait for the consumer
+    streaming_window_s: float = 1.0  # a data frame within this counts as streaming: its slot is safe [s]
     advertised: tuple[tuple[str, str], ...] = ()  # (topic, type) this side publishes, for __topic_list
 
 
@@ -234,7 +244,7 @@ class _RateLimitedLog:
 
 class _Conn:
     __slots__ = ("id", "sock", "peer", "parser", "outbuf", "mask", "last_rx", "frame_started", "tables",
-                 "skip_next", "warned", "connected_mono", "frames")
+                 "skip_next", "warned", "connected_mono", "frames", "last_data")
 
     def __init__(self, cid: int, sock: socket.socket, peer: str, parser: FrameParser, now: float):
         self.id = cid
@@ -249,7 +259,8 @@ class _Conn:
         self.tables: dict[str, dict[str, str]] = {k: {} for k in _REGISTER.values()}
         self.skip_next = False
         self.warned: set[str] = set()
-        self.frames = 0  # complete frames received (a real app sends a keepalive at once)
+        self.frames = 0  # complete frames received
+        self.last_data: float | None = None  # newest data frame on a registered topic (time.monotonic())
 
     def registrations(self) -> int:
         return sum(len(t) for t in self.tables.values())
@@ -260,15 +271,21 @@ class RosTcpServer:
 
     def __init__(self, cfg: ServerConfig, notify: Callable[[], None] | None = None,
                  now_ns: Callable[[], int] = time.time_ns,
-                 decoder: Callable[[str], Any] = ros1.lookup, logger: logging.Logger | None = None):
+                 decoder: Callable[[str], Any] = ros1.lookup, logger: logging.Logger | None = None,
+                 admit: Callable[[str], str | None] | None = None):
+        """``admit(host)``: None if a peer at that address may connect, else why not (default: all)."""
         self.cfg = cfg
+        self._admit = admit or (lambda host: None)
+        self._protected: frozenset[int] = frozenset()
+        self.worst_cycle_s = 0.0  # the I/O thread's longest pass (select excluded) [wall s]
+        self.slow_cycles = 0  # passes longer than SLOW_CYCLE_S
         self.log = logger or _log
         self._warn = _RateLimitedLog(self.log)
         self._notify = notify or (lambda: None)
         self._now_ns = now_ns
         self._decoder = decoder
         self.counters = Counters(
-            "connections", "refused", "evicted", "disconnects", "protocol_errors", "stalled", "idle_closed", "frames_in",
+            "connections", "refused", "refused_address", "evicted", "disconnects", "protocol_errors", "stalled", "idle_closed", "frames_in",
             "bytes_in", "frames_out", "bytes_out", "keepalives", "commands", "unknown_commands",
             "unregistered_topic", "unknown_type", "send_overflow", "dropped_out", "service_frames_skipped")
         self._events: collections.deque[Event] = collections.deque()
@@ -346,6 +363,14 @@ class RosTcpServer:
     def send_command(self, conn: int, name: str, body: dict) -> bool:
         return self._enqueue(conn, encode_command(name, body))
 
+    def close_connection(self, conn: int, reason: str) -> bool:
+        """Close one connection from any thread (e.g. its address was unpaired)."""
+        return self._enqueue(conn, reason)
+
+    def protect(self, conns) -> None:
+        """Connections that must keep their slot whatever they send (the controller)."""
+        self._protected = frozenset(conns)
+
     def connections(self) -> list[ConnectionInfo]:
         with self._lock:
             return [ConnectionInfo(c.id, c.peer, dict(c.tables["publish"]), dict(c.tables["subscribe"]))
@@ -357,7 +382,7 @@ class RosTcpServer:
             return sum(c.parser.pending + len(c.outbuf) for c in self._conns.values())
 
     # ---- internals (I/O thread) -------------------------------------------------------------
-    def _enqueue(self, conn: int, frame: bytes) -> bool:
+    def _enqueue(self, conn: int, frame: bytes | str) -> bool:  # a str: close with that reason
         if not self.running or self._stop.is_set():
             return False
         if len(self._outq) >= self.cfg.max_pending_events:
@@ -382,7 +407,9 @@ class RosTcpServer:
         try:
             while not self._stop.is_set():
                 self._update_pause()
-                for key, mask in self._sel.select(self._tick_s):
+                events = self._sel.select(self._tick_s)
+                t0 = time.monotonic()
+                for key, mask in events:
                     if key.data == "listener":
                         self._accept()
                     elif key.data == "wake":
@@ -401,6 +428,11 @@ class RosTcpServer:
                             self._on_writable(c)
                 self._drain_outgoing()
                 self._check_timeouts()
+                took = time.monotonic() - t0
+                if took > self.worst_cycle_s:
+                    self.worst_cycle_s = took
+                if took > SLOW_CYCLE_S:
+                    self.slow_cycles += 1
         except Exception:  # the I/O thread must never die silently
             self.log.exception("ROS-TCP server I/O thread failed")
         finally:
@@ -446,7 +478,13 @@ class RosTcpServer:
                 return
             host = addr[0]
             peer = f"[{host}]:{addr[1]}" if ":" in host else f"{host}:{addr[1]}"
-            if len(self._conns) >= self.cfg.max_connections and not self._evict_mute(peer):
+            why = self._admit(host)
+            if why is not None:
+                self.counters.inc("refused_address")
+                self._warn.warning("refused %s: %s", peer, why)
+                self._refuse(sock, why)
+                continue
+            if len(self._conns) >= self.cfg.max_connections and not self._evict_for(peer):
                 self.counters.inc("refused")
                 self._warn.warning("refused %s: already %d connections (max_connections)", peer, len(self._conns))
                 sock.close()
@@ -469,15 +507,34 @@ class RosTcpServer:
             self._queue_frame(c, handshake_frame(self.cfg.protocol))  # the handshake goes first
             self._notify()
 
-    def _evict_mute(self, newcomer: str) -> bool:
-        """At the connection limit: close the oldest connection that never sent a single frame (the apps
-        send a keepalive on connect), so idle sockets cannot lock the headset out. False if none."""
-        mute = [c for c in self._conns.values() if c.frames == 0]
-        if not mute:
+    def _refuse(self, sock: socket.socket, why: str) -> None:
+        """Tell a refused app why (its log shows ``__error``), without waiting for it, then close."""
+        try:
+            sock.setblocking(False)
+            sock.send(handshake_frame(self.cfg.protocol) + encode_command("__error", {"text": f"T2H: {why}"}))
+        except OSError:
+            pass
+        try:
+            sock.close()
+        except OSError:
+            pass
+
+    def _evict_for(self, newcomer: str) -> bool:
+        """At the connection limit: close the connection that looks least like a working app
+        (:func:`~.access.pick_eviction`) to admit ``newcomer``. False if every slot is an app that
+        streams, or the controller."""
+        now = time.monotonic()
+        window_ns = int(self.cfg.streaming_window_s * 1e9)
+        views = [SlotView(c.id, int(c.connected_mono * 1e9), bool(c.tables["publish"]),
+                          None if c.last_data is None else int(c.last_data * 1e9), c.id in self._protected)
+                 for c in self._conns.values()]
+        victim = pick_eviction(views, int(now * 1e9), window_ns)
+        if victim is None:
             return False
-        oldest = min(mute, key=lambda c: c.connected_mono)
+        c = self._conns[victim]
+        what = "registered nothing" if not c.tables["publish"] else "sent no data lately"
         self.counters.inc("evicted")
-        self._close(oldest, f"never sent a frame; evicted to admit {newcomer} (max_connections)", error=True)
+        self._close(c, f"{what}; evicted to admit {newcomer} (max_connections)", error=True)
         return True
 
     def _on_readable(self, c: _Conn) -> None:
@@ -542,6 +599,7 @@ class RosTcpServer:
             msg = cls.deserialize(payload)
         except ros1.Ros1Error as exc:
             raise ProtocolError(f"bad payload on {dest!r}: {exc}") from None
+        c.last_data = now
         self._push(Data(c.id, dest, mtype, msg, stamp_ns, now))
 
     def _command(self, c: _Conn, name: str, payload: bytes) -> None:
@@ -635,7 +693,11 @@ class RosTcpServer:
             except IndexError:
                 return
             c = self._conns.get(cid)
-            if c is not None:  # a frame for a connection that just closed is dropped
+            if c is None:  # a frame for a connection that just closed is dropped
+                continue
+            if isinstance(frame, str):
+                self._close(c, frame, error=False)
+            else:
                 self._queue_frame(c, frame)
 
     def _check_timeouts(self) -> None:
