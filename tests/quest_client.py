@@ -155,7 +155,8 @@ class QuestClient:
     """Plays one Quest app over one TCP connection. Thread-safe sends; a reader thread decodes replies."""
 
     def __init__(self, host: str, port: int, app: str = "quest2ros", hands=HANDS, timeout: float = 10.0,
-                 register: bool = True, keepalive_s: float = 1.0, max_kept: int = 100_000):
+                 register: bool = True, keepalive_s: float = 1.0, max_kept: int = 100_000, source: str | None = None):
+        """``source``: the local address to connect from (e.g. ``127.0.0.2``: another headset on loopback)."""
         if app not in ("quest2ros", "paper"):
             raise ValueError(f"unknown app {app!r}")
         self.host, self.port, self.app = host, port, app
@@ -164,6 +165,7 @@ class QuestClient:
         self.register = register
         self.keepalive_s = keepalive_s
         self.max_kept = max_kept
+        self.source = source
         self.sock: socket.socket | None = None
         self.state = {h: _HandState() for h in HANDS}
         self.sent_frames = 0
@@ -199,7 +201,8 @@ class QuestClient:
         """Connect, check the handshake (the server's first frame), send a keepalive and the registrations."""
         self._closed.clear()
         self._stop.clear()
-        self.sock = socket.create_connection((self.host, self.port), timeout=self.timeout)
+        self.sock = socket.create_connection((self.host, self.port), timeout=self.timeout,
+                                             source_address=(self.source, 0) if self.source else None)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         dest, payload = self._read_frame_blocking()
         if dest != "__handshake":
