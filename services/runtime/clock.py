@@ -91,3 +91,36 @@ class Ticker:
             return stop.is_set()
         self.next += self.period_wall
         return stop.wait(delay)
+
+
+class CycleMeter:
+    """The work time of a loop that waits for its inputs (:meth:`Service.wait`) instead of ticking.
+
+    A pass is the time from one wait's return to the next wait's call; a pass longer than the
+    wait it ends with (the loop's own wake period: it could not keep even that) is an overrun.
+    Both are counted while the loop runs, like :class:`Ticker`'s, so health shows an overloaded
+    loop at once. Simulated seconds.
+    """
+
+    def __init__(self, clock: Clock):
+        self.clock = clock
+        self.cycles = 0
+        self.overruns = 0
+        self.worst_s = 0.0
+        self._start: float | None = None
+
+    def begin(self) -> None:
+        """A wait returned: a pass starts."""
+        self._start = time.monotonic()
+
+    def end(self, budget_s: float | None) -> None:
+        """The loop waits again: the pass ends (``budget_s``: its bound, simulated seconds)."""
+        if self._start is None:
+            return
+        took = (time.monotonic() - self._start) * self.clock.speed
+        self._start = None
+        self.cycles += 1
+        if took > self.worst_s:
+            self.worst_s = took
+        if budget_s is not None and took > budget_s:
+            self.overruns += 1

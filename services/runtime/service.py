@@ -27,7 +27,7 @@ from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError, Message, decode
 from t2h.schemas.messages import Header, Health
 
-from .clock import Clock, Ticker
+from .clock import Clock, CycleMeter, Ticker
 from .config import ServiceSettings, ZenohConfig, dump
 from .stats import Counters, LatencyWindow
 
@@ -188,6 +188,7 @@ class Service:
         self._inputs: list[Input] = []
         self._outputs: list[Output] = []
         self._tickers: list[Ticker] = []
+        self._cycle = CycleMeter(self.clock)  # passes of a loop driven by wait()
         self._decls: list[Any] = []
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -264,11 +265,14 @@ class Service:
         return self._stop
 
     def wait(self, sim_s: float) -> bool:
-        """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping."""
+        """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping.
+        The pass since the previous wait is measured for health (a pass over ``sim_s`` is an overrun)."""
+        self._cycle.end(sim_s)
         if self._stop.is_set():
             return True
         self._wake.wait(self.clock.to_wall(sim_s))
         self._wake.clear()
+        self._cycle.begin()
         return self._stop.is_set()
 
     # ---- lifecycle -------------------------------------------------------------------------
@@ -345,6 +349,9 @@ class Service:
         if self._tickers:
             counters["loop_overruns"] = counters.get("loop_overruns", 0) + sum(t.overruns for t in self._tickers)
             lat["loop_worst_late_ms"] = round(max(t.worst_late_s for t in self._tickers) * 1000.0, 3)
+        if self._cycle.cycles:
+            counters["loop_overruns"] = counters.get("loop_overruns", 0) + self._cycle.overruns
+            lat["loop_worst_cycle_ms"] = round(self._cycle.worst_s * 1000.0, 3)
         for name, win in self.latency.items():
             for stat, v in win.summary().items():
                 lat[f"{name}_{stat}"] = v
