@@ -207,3 +207,190 @@ class FakeClock:
     def advance_ns(self, ns: int) -> int:
         self.t_ns += ns
         return self.t_ns
+
+
+# ---- the whole simulated loop as processes (fault matrix, soak: tests/test_faults.py, test_soak.py) ----
+
+
+def rss_kb(pid: int) -> int | None:
+    """Resident memory of a process [kB] (Linux /proc), None once it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+class SimLoop:
+    """Every service of ``t2h up --sim`` (the same argv: :func:`t2h.services.harness.up.plan`) as its own
+    process on a loopback router, each one killable and restartable alone, logs in ``log_dir``."""
+
+    def __init__(self, log_dir: Path, extra: dict[str, list[str]] | None = None):
+        from t2h.services.harness import up
+
+        self.zport, self.quest_port = free_port(), free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.zport}"
+        args = up.build_parser().parse_args(["--sim", "--router", self.endpoint, "--quest-host", "127.0.0.1",
+                                             "--quest-port", str(self.quest_port)])
+        self.argv = dict(up.plan(args, self.endpoint))
+        for name, sets in (extra or {}).items():
+            self.argv[name] = self.argv[name] + sets
+        self.log_dir = log_dir
+        self.procs: dict[str, Proc] = {}
+        self.starts: dict[str, int] = {}
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.argv)
+
+    def start(self, name: str) -> Proc:
+        n = self.starts[name] = self.starts.get(name, 0) + 1
+        env = {"T2H_ZENOH__CONNECT": f'["{self.endpoint}"]'}  # as `t2h up` gives its children
+        p = self.procs[name] = Proc(self.argv[name], env=env, log_path=self.log_dir / f"{name}-{n}.log")
+        return p
+
+    def start_all(self) -> None:
+        for name in self.argv:
+            self.start(name)
+
+    def kill(self, name: str) -> int:
+        """SIGKILL (no goodbye), reaped; returns the wall-clock ns just before the signal."""
+        p = self.procs[name]
+        t = time.time_ns()
+        p.p.send_signal(signal.SIGKILL)
+        p.p.wait(10)
+        p.stop()
+        return t
+
+    def dead(self) -> list[str]:
+        return [n for n, p in self.procs.items() if not p.alive()]
+
+    def rss_kb(self) -> dict[str, int | None]:
+        return {n: rss_kb(p.pid) for n, p in self.procs.items()}
+
+    def output(self, name: str) -> str:
+        return self.procs[name].output()
+
+    def stop_all(self) -> dict[str, int]:
+        codes = {}
+        for name in reversed(list(self.procs)):  # the router last
+            codes[name] = self.procs[name].stop()
+        return codes
+
+
+class LoopOperator:
+    """The operator, test side, for :class:`SimLoop`: one Quest app (``tests.quest_client``) through the bridge.
+
+    From a thread at 20 Hz, as a person would: holds the grasp (index trigger) and the deadman (A), moves
+    the arm back and forth along y at ``speed_mps`` within ``span_m`` of the object's start; after a
+    watchdog stop (the commander then wants every held control released) releases and presses again;
+    reconnects when the bridge goes away (the app retries every second). :meth:`regrasp` opens, goes back
+    to the object (its ``ObjectState`` position) and closes again: after a new world or a new commander.
+    """
+
+    def __init__(self, port: int, robot: Collector, obj: Collector, speed_mps: float = 0.02, span_m: float = 0.015,
+                 center_y_m: float = -0.2):
+        from .quest_client import QuestClient
+
+        self.port, self.robot, self.obj = port, robot, obj
+        self.speed, self.span, self.center_y = speed_mps, span_m, center_y_m
+        self.app = wait_until(lambda: _try_connect(QuestClient, port), 60, interval=0.2, what="the bridge's port")
+        self.app.start_stream(72.0)
+        self.phase = "hold"  # hold | open | close
+        self.sign = 1.0
+        self.rearms = 0
+        self.disconnects = 0
+        self.reconnects = 0
+        self._not_driving_since: float | None = None
+        self._last_rearm = 0.0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, name="loop-operator", daemon=True)
+        time.sleep(0.5)  # everything released first: the mapping arms on a release
+        self._t.start()
+
+    # app frame -> robot frame (the authors' map): robot y = -app z
+    def _twist_y(self, vy: float) -> None:
+        self.app.set_twist("right", (0.0, 0.0, -vy), (0.0, 0.0, 0.0))
+
+    def _run(self) -> None:
+        connected = True
+        while not self._stop.wait(0.05):
+            if connected and self.app.closed:
+                connected = False
+                self.disconnects += 1
+            if not connected:  # the app retries about every second, as the real one does
+                try:
+                    self.app.close()
+                    self.app.connect()
+                    self.app.start_stream(72.0)
+                    connected = True
+                    self.reconnects += 1
+                except (OSError, EOFError, AssertionError):
+                    time.sleep(0.5)
+                    continue
+            try:
+                self._step()
+            except OSError:
+                pass
+
+    def _step(self) -> None:
+        st = self.robot.last()
+        if st is None:
+            return
+        now = time.monotonic()
+        y = st.position_m[1]
+        if self.phase == "hold":
+            if y > self.center_y + self.span:
+                self.sign = -1.0
+            elif y < self.center_y - self.span:
+                self.sign = 1.0
+            self._twist_y(self.sign * self.speed)
+            self._press(index=1.0, grip=0.0)
+        elif self.phase == "open":
+            o = self.obj.last()
+            target = o.position_m[1] if o is not None else self.center_y
+            err = target - y
+            # above the mapping's 5 mm/s deadband, or it would not move at all
+            vy = 0.0 if abs(err) < 0.003 else (1.0 if err > 0 else -1.0) * max(0.008, min(self.speed, 2.0 * abs(err)))
+            self._twist_y(vy)
+            self._press(index=0.0, grip=1.0)
+            if st.gripper_width_m > 0.065 and abs(err) < 0.003:
+                self.phase = "close"
+        elif self.phase == "close":
+            self._twist_y(0.0)
+            self._press(index=1.0, grip=0.0)
+            if st.grasped:
+                self.center_y = y
+                self.phase = "hold"
+        # a watchdog stop (or a new commander) disarms every held control: release, then press again
+        driving = st.mode == "teleop" and now - self.robot.items[-1][0] < 0.5
+        if driving:
+            self._not_driving_since = None
+        elif self._not_driving_since is None:
+            self._not_driving_since = now
+        elif now - self._not_driving_since > 0.3 and now - self._last_rearm > 1.0:
+            self._last_rearm = now
+            self.rearms += 1
+            self.app.set_inputs("right", lower=False, index=0.0, middle=0.0)
+            time.sleep(0.15)
+
+    def _press(self, index: float, grip: float) -> None:
+        self.app.set_inputs("right", lower=True, index=index, middle=grip)
+
+    def regrasp(self) -> None:
+        """Open, go back to the object, close (the thread does it; returns at once)."""
+        self.phase = "open"
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(5)
+        self.app.close()
+
+
+def _try_connect(cls, port: int):
+    try:
+        return cls("127.0.0.1", port, hands=("right",)).connect()
+    except (OSError, EOFError):
+        return None
