@@ -28,21 +28,7 @@ import time
 
 import pytest
 
-from t2h.schemas import keys
-from t2h.schemas.messages import (
-    AutonomyState,
-    CalibrationStatus,
-    ControllerState,
-    GraspTighten,
-    HapticFeedback,
-    Health,
-    ObjectState,
-    RobotState,
-)
-from t2h.services.runtime.config import ZenohConfig
-from t2h.services.runtime.service import open_session
-
-from .util import Collector, LoopOperator, SimLoop, wait_until
+from .util import SPEED, Collector, LoopOperator, LoopWatch, SimLoop, loop_running, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(1500)]
 ROBOT = "panda"
@@ -51,7 +37,6 @@ ARM_STOP_MS = 150.0
 VIBRATION_ZERO_MS = 500.0
 AUTONOMY_STALE_MS = 500.0
 RESTORE_TIMEOUT_S = 150.0  # a process start plus Zenoh's reconnect back-off on a loaded 2-core machine
-SPEED = 0.02
 #: what each death must cause (see the module docstring)
 EFFECTS = {
     "sensor": {"vibration", "autonomy"},
@@ -62,46 +47,6 @@ EFFECTS = {
     "commander": {"autonomy", "regrasp"},
     "router": {"arm_by_log", "vibration"},
 }
-
-
-class Watch:
-    """The test's eyes on the bus (one client session of the router)."""
-
-    def __init__(self, endpoint: str):
-        self.session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
-        s = self.session
-        self.ctl = Collector(s, keys.controller_state(ROBOT, "right"), ControllerState, keep=20000)
-        self.robot = Collector(s, keys.robot_state(ROBOT), RobotState, keep=20000)
-        self.obj = Collector(s, keys.sim_object(ROBOT), ObjectState, keep=2000)
-        self.autonomy = Collector(s, keys.autonomy_state(ROBOT), AutonomyState, keep=5000)
-        self.feedback = Collector(s, keys.haptic_feedback(ROBOT), HapticFeedback, keep=20000)
-        self.cal = Collector(s, keys.calibration_status(ROBOT), CalibrationStatus, keep=2000)
-        self.tighten = Collector(s, keys.grasp_tighten(ROBOT), GraspTighten, keep=2000)
-        self.health = Collector(s, keys.health_all(ROBOT), Health, keep=5000)
-
-    def close(self) -> None:
-        for c in (self.ctl, self.robot, self.obj, self.autonomy, self.feedback, self.cal, self.tighten, self.health):
-            c.close()
-        self.session.close()
-
-
-def running(w: Watch, op: LoopOperator, loop: SimLoop, since_ns: int) -> bool:
-    """The loop runs: grasped and moving under teleop, vibration felt at the app, autonomy active, all
-    judged on messages stamped after ``since_ns`` (and on the app's receive stamps)."""
-    now_ns = time.time_ns()
-    r = w.robot.last()
-    if r is None or r.header.stamp_ns < max(since_ns, now_ns - 500 * MS):
-        return False
-    if not (r.grasped and r.mode == "teleop" and max(abs(v) for v in r.linear_mps) > 0.8 * SPEED):
-        return False
-    felt = [h for h in op.app.haptics("right")[-200:] if h.kernel_ns and h.kernel_ns >= max(since_ns, now_ns - 10**9)]
-    if not felt or max(h.amplitude for h in felt) < 0.2:
-        return False
-    a = w.autonomy.last()
-    if a is None or a.header.stamp_ns < max(since_ns, now_ns - 500 * MS) or not a.enabled \
-            or a.state not in ("referencing", "monitoring"):
-        return False
-    return not loop.dead()
 
 
 def first_stamp(col: Collector, after_ns: int, pred) -> int | None:
@@ -129,7 +74,7 @@ def log_times(text: str, needle: str) -> list[int]:
 def sim_loop(tmp_path):
     loop = SimLoop(tmp_path)
     loop.start_all()
-    w = Watch(loop.endpoint)
+    w = LoopWatch(loop.endpoint)
     op = None
     try:
         wait_until(lambda: (f := w.feedback.last()) is not None and f.state == "active", 120,
@@ -148,7 +93,7 @@ def sim_loop(tmp_path):
 def test_fault_matrix(sim_loop, tmp_path):
     loop, w, op = sim_loop
     t = time.time_ns()
-    wait_until(lambda: running(w, op, loop, t), RESTORE_TIMEOUT_S, what="the loop running (grasp, motion, feel)")
+    wait_until(lambda: loop_running(w, op, loop, t), RESTORE_TIMEOUT_S, what="the loop running (grasp, motion, feel)")
     rows: dict[str, dict] = {}
     for name in ("sensor", "haptics", "autonomy", "world", "quest_bridge", "commander", "router"):
         rows[name] = one_fault(name, loop, w, op)
@@ -166,10 +111,10 @@ def _cell(v) -> str:
     return "-" if v is None else f"{v:.0f}" if isinstance(v, float) and v >= 10 else f"{v}"
 
 
-def one_fault(name: str, loop: SimLoop, w: Watch, op: LoopOperator) -> dict:
+def one_fault(name: str, loop: SimLoop, w: LoopWatch, op: LoopOperator) -> dict:
     effects = EFFECTS[name]
     t = time.time_ns()
-    wait_until(lambda: running(w, op, loop, t), RESTORE_TIMEOUT_S, what=f"the loop running before killing {name}")
+    wait_until(lambda: loop_running(w, op, loop, t), RESTORE_TIMEOUT_S, what=f"the loop running before killing {name}")
     row: dict = {}
     disconnects = op.disconnects
     t_kill = loop.kill(name)
@@ -221,7 +166,7 @@ def one_fault(name: str, loop: SimLoop, w: Watch, op: LoopOperator) -> dict:
                    (o := w.obj.last()) is not None and o.header.stamp_ns > t_restart, RESTORE_TIMEOUT_S,
                    what=f"the new {name} running")
         op.regrasp()
-    wait_until(lambda: running(w, op, loop, t_restart), RESTORE_TIMEOUT_S, what=f"the loop restored after {name}")
+    wait_until(lambda: loop_running(w, op, loop, t_restart), RESTORE_TIMEOUT_S, what=f"the loop restored after {name}")
     row["restore_s"] = round((time.time_ns() - t_restart) / 1e9, 1)
     if name == "router":
         # nobody saw the arm while the router was gone: the commander's own log says when it stopped, and the

@@ -12,9 +12,21 @@ from pathlib import Path
 from typing import Callable
 
 from t2h.schemas import keys
-from t2h.schemas.messages import ControllerState, Header, RobotState
+from t2h.schemas.messages import (
+    AutonomyState,
+    CalibrationStatus,
+    ControllerState,
+    GraspTighten,
+    HapticFeedback,
+    Header,
+    Health,
+    ObjectState,
+    RobotState,
+)
 from t2h.services.runtime.collect import Collector
+from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.launcher import free_port
+from t2h.services.runtime.service import open_session
 
 __all__ = ["Collector", "free_port"]  # re-exported: tests take them from here
 
@@ -210,6 +222,8 @@ class FakeClock:
 
 
 # ---- the whole simulated loop as processes (fault matrix, soak: tests/test_faults.py, test_soak.py) ----
+SPEED = 0.02  # [m/s] the LoopOperator moves the arm at this speed
+MS = 1_000_000
 
 
 def rss_kb(pid: int) -> int | None:
@@ -278,6 +292,46 @@ class SimLoop:
         for name in reversed(list(self.procs)):  # the router last
             codes[name] = self.procs[name].stop()
         return codes
+
+
+class LoopWatch:
+    """The test's eyes on the bus (one client session of the router)."""
+
+    def __init__(self, endpoint: str):
+        self.session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
+        s = self.session
+        self.ctl = Collector(s, keys.controller_state(ROBOT, "right"), ControllerState, keep=20000)
+        self.robot = Collector(s, keys.robot_state(ROBOT), RobotState, keep=20000)
+        self.obj = Collector(s, keys.sim_object(ROBOT), ObjectState, keep=2000)
+        self.autonomy = Collector(s, keys.autonomy_state(ROBOT), AutonomyState, keep=5000)
+        self.feedback = Collector(s, keys.haptic_feedback(ROBOT), HapticFeedback, keep=20000)
+        self.cal = Collector(s, keys.calibration_status(ROBOT), CalibrationStatus, keep=2000)
+        self.tighten = Collector(s, keys.grasp_tighten(ROBOT), GraspTighten, keep=2000)
+        self.health = Collector(s, keys.health_all(ROBOT), Health, keep=5000)
+
+    def close(self) -> None:
+        for c in (self.ctl, self.robot, self.obj, self.autonomy, self.feedback, self.cal, self.tighten, self.health):
+            c.close()
+        self.session.close()
+
+
+def loop_running(w: "LoopWatch", op: "LoopOperator", loop: SimLoop, since_ns: int) -> bool:
+    """The loop runs: grasped and moving under teleop, vibration felt at the app, autonomy active, all
+    judged on messages stamped after ``since_ns`` (and on the app's receive stamps)."""
+    now_ns = time.time_ns()
+    r = w.robot.last()
+    if r is None or r.header.stamp_ns < max(since_ns, now_ns - 500 * MS):
+        return False
+    if not (r.grasped and r.mode == "teleop" and max(abs(v) for v in r.linear_mps) > 0.8 * SPEED):
+        return False
+    felt = [h for h in op.app.haptics("right")[-200:] if h.kernel_ns and h.kernel_ns >= max(since_ns, now_ns - 10**9)]
+    if not felt or max(h.amplitude for h in felt) < 0.2:
+        return False
+    a = w.autonomy.last()
+    if a is None or a.header.stamp_ns < max(since_ns, now_ns - 500 * MS) or not a.enabled \
+            or a.state not in ("referencing", "monitoring"):
+        return False
+    return not loop.dead()
 
 
 class LoopOperator:
