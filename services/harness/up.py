@@ -164,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"T2H is up ({'simulated' if args.sim else 'configured'} hardware, {len(group.children)} processes, "
               f"logs in {args.logs}).\n"
               f"  Quest2ROS app: set the ROS IP / port to one of {addrs}  (same Wi-Fi as this machine)\n"
+              f"  A headset not on loopback is refused until paired: `t2h quest-bridge pair` lists it, "
+              f"`t2h quest-bridge pair ADDRESS` confirms it\n"
               f"  Hold A and move the controller to drive the arm; back trigger closes the gripper, side trigger\n"
               f"  opens it; B recalibrates the sensors (nothing touching them). Ctrl-C stops everything.",
               flush=True)
