@@ -72,11 +72,21 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
         from .quest_client import QuestClient
         with QuestClient("127.0.0.1", qport) as app:  # connects (handshake checked)
             app.start_stream(72.0)
-            time.sleep(0.5)  # triggers released first (the mapping requires it at start)
+            # triggers released first (the mapping requires it at start), until the app drives (the
+            # bridge gives it the controls after 0.5 s of streaming) and the commander sees it
+            wait_until(lambda: robot and robot[-1].last_command_age_ms is not None
+                       and robot[-1].last_command_age_ms < 200, timeout=30, what="the commander sees the app")
+            time.sleep(0.1)
             app.set_inputs("right", index=1.0)
             t_close = time.monotonic()
-            wait_until(lambda: [h for h in app.haptics("right") if h.amplitude > 0.2], timeout=30,
-                       what="vibration on the right controller")
+
+            def felt():
+                if robot[-1].mode == "watchdog":  # a loaded machine tripped it: held controls count again
+                    app.set_inputs("right", index=0.0)  # only after a release, as for a person
+                    time.sleep(0.15)
+                    app.set_inputs("right", index=1.0)
+                return [h for h in app.haptics("right") if h.amplitude > 0.2]
+            wait_until(felt, timeout=30, what="vibration on the right controller")
             felt_after = time.monotonic() - t_close
             app.set_inputs("right", index=0.0)
             app.stop_stream()
