@@ -14,7 +14,7 @@ stamps (and on the kernel's receive stamps of the haptic frames at the app):
 - the autonomy's inputs stop (sensor, haptics, commander): it says ``stale`` (no tightening) within 500 ms;
 - restarting only that service restores the loop: grasp held, arm moving, vibration felt, autonomy active
   again; the restarted haptics resumes with the stored calibration (said in its status and health) instead
-  of recalibrating on the pressed gel. A new world or a new (simulated) commander is a new trial: the
+  of recalibrating on the pressed gel, and a calibration asked for mid-grasp is refused. A new world or a new (simulated) commander is a new trial: the
   operator grasps again.
 
 The numbers are printed as a table (``pytest -s``) and written to ``fault-matrix.json`` in the test folder.
@@ -27,6 +27,10 @@ import re
 import time
 
 import pytest
+
+from t2h.schemas import keys
+from t2h.schemas.codec import decode
+from t2h.schemas.messages import CalibrationStatus
 
 from .util import SPEED, Collector, LoopOperator, LoopWatch, SimLoop, loop_running, wait_until
 
@@ -187,4 +191,12 @@ def one_fault(name: str, loop: SimLoop, w: LoopWatch, op: LoopOperator) -> dict:
                        what="health of the new haptics service")
         assert "calibration:resumed" in h.flags, h.flags
         row["resumed"] = resumed[0].message.split(":")[0]
+        # B pressed now, mid-grasp: refused (a reference on the pressed gel would read the grasp as nothing)
+        replies = list(w.session.get(keys.calibrate(ROBOT), timeout=10.0))
+        assert replies and replies[0].ok is not None
+        st = decode(replies[0].ok.payload.to_bytes(), CalibrationStatus)
+        assert st.state == "failed" and "calibration refused" in st.message and "grasp" in st.message, st
+        t1 = time.time_ns()
+        wait_until(lambda: loop_running(w, op, loop, t1), 30, what="the feel kept after the refused calibration")
+        row["calibration_mid_grasp"] = "refused"
     return row

@@ -24,7 +24,7 @@ import dataclasses
 import time
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError
+from t2h.schemas.codec import DecodeError, decode
 from t2h.schemas.messages import (
     CalibrationRequest,
     CalibrationStatus,
@@ -64,11 +64,30 @@ class HapticsService(Service):
         self._last_status_wall = 0.0
         self.feedback_count = 0
         self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
-        self.robot_in = self.subscribe(keys.robot_state(self.robot), RobotState, keys.STATE,
-                                       cfg.robot_state_max_age_ms / 1000.0)
+        # The robot state (>= 100 Hz) only matters when a calibration starts: kept raw, decoded then, and
+        # it does not wake the loop (which runs on every tactile frame).
+        self._robot_raw: tuple[bytes, float] | None = None
+        self._robot_used: tuple[bytes, float] | None = None
+        self._decls.append(self.session.declare_subscriber(keys.robot_state(self.robot), self._on_robot_state))
         self.store_path = store.store_path(cfg, self.robot, self.instance)
         self.store_errors = 0
         self._restore()
+
+    # Runs on a Zenoh thread: keep the newest, nothing else.
+    def _on_robot_state(self, sample) -> None:
+        self._robot_raw = (sample.payload.to_bytes(), time.monotonic())
+
+    def _update_robot_state(self) -> None:
+        raw = self._robot_raw
+        if raw is None or raw is self._robot_used:
+            return
+        self._robot_used = raw
+        try:
+            msg = decode(raw[0], RobotState)
+        except DecodeError as exc:
+            self.decode_error(keys.robot_state(self.robot), exc)
+            return
+        self.logic.on_robot_state(msg.grasped, msg.grasp_id, self.now_ns(raw[1]))
 
     # ---- the stored calibration ---------------------------------------------------------------
     def _restore(self) -> None:
@@ -137,7 +156,10 @@ class HapticsService(Service):
         self.pending_queries.clear()
 
     def handle_requests(self) -> None:
-        for req in self.cal_requests.take():
+        requests = self.cal_requests.take()
+        if requests or self.logic.calibrator.wanted_on_start:
+            self._update_robot_state()  # the calibration guard needs the newest robot state
+        for req in requests:
             sensors = list(req.msg.sensors) if req.msg is not None else []
             reason = (req.msg.reason if req.msg is not None else "") or ("query" if req.is_query else "request")
             if req.is_query:
@@ -176,8 +198,6 @@ class HapticsService(Service):
         idle = 1.0 / self.cfg.idle_rate_hz
         next_status = 0.0
         while not self.wait(idle):
-            for rec in self.robot_in.take():
-                self.logic.on_robot_state(rec.msg.grasped, rec.msg.grasp_id, self.now_ns(rec.recv_wall))
             self.handle_requests()
             if self.slips is not None and self.slips.take():
                 self.logic.on_slip(self.now_ns())
