@@ -20,7 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "script-operator": ("t2h.services.command.script_operator.service",
                         "plays a script (a timeline of controller states) as the operator"),
     "world": ("t2h.services.sim.service", "simulated object between the fingers"),
-    "press": ("t2h.services.sim.press", "scripted press-and-release of a simulated object on the sim gels"),
+    "console": ("t2h.services.console.service", "the operator's web page: live view, calibrate, autonomy, E-stop"),
+    "press": ("t2h.services.sim.press.service", "scripted press-and-release of a simulated object on the sim gels"),
     # the harness (starts and drives services)
     "up": ("t2h.services.harness.up", "start every service as separate processes"),
     "demo": ("t2h.services.harness.demo", "run the whole simulated loop, print a summary and plot feedback"),
@@ -31,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("t2h.services.tools.calibrate", "ask the haptics service to calibrate and wait for it"),
     "health": ("t2h.services.tools.health", "which services are alive, and their health messages"),
     "record": ("t2h.services.tools.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    "certs": ("t2h.services.tools.certs", "make the lab CA, each site's certificate and the passwords (mTLS, ACL)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),
     "bench": ("t2h.bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),

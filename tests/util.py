@@ -448,3 +448,48 @@ def _try_connect(cls, port: int):
         return cls("127.0.0.1", port, hands=("right",)).connect()
     except (OSError, EOFError):
         return None
+
+
+# ---- harness and world tests: windows on message stamps, the commander's view of the operator ----------
+def stamped_window(watch: Collector, since_ns: int, span_s: float) -> list | None:
+    """The messages stamped at or after ``since_ns`` once they cover ``span_s`` seconds of their own
+    stamps (None before): a window measured on the publisher's clock, not on a sleep of the test's."""
+    msgs = [m for m in watch.msgs() if m.header.stamp_ns >= since_ns]
+    if msgs and msgs[-1].header.stamp_ns - msgs[0].header.stamp_ns >= span_s * 1e9:
+        return msgs
+    return None
+
+
+def wait_stamped(watch: Collector, span_s: float, since_ns: int | None = None, timeout: float = 10.0,
+                 what: str = "a window of messages") -> list:
+    """Wait until ``watch`` holds ``span_s`` seconds of messages (by stamp) from ``since_ns`` (default:
+    now, on the wall clock: the stamps of a speed-1 service)."""
+    t0 = time.time_ns() if since_ns is None else since_ns
+    return wait_until(lambda: stamped_window(watch, t0, span_s), timeout=timeout, what=what)
+
+
+def commander_has_stream(robot: Collector[RobotState], timeout: float = 15.0) -> RobotState:
+    """Wait until the commander's robot state shows it receives the operator's controller stream.
+
+    A button the commander first sees held does nothing until it has been seen released (and B is
+    edge-triggered): a press sent before the commander has the stream can be lost. While the test's
+    operator sends nothing pressed, a reported command age means a release has been seen."""
+    return wait_until(lambda: (s := robot.last()) is not None and s.last_command_age_ms is not None and s,
+                      timeout=timeout, what="the commander receiving the operator's stream")
+
+
+# ---- browser tests (the console): Debian's Chromium driven by Playwright --------------------------------
+CHROMIUM = "/usr/bin/chromium"
+#: no GPU, no sandbox (root in CI), nothing fetched from the network by the browser itself
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def chromium(playwright, user_data_dir: Path, width: int = 1400, height: int = 1000):
+    """A headless Chromium context with a fresh profile in ``user_data_dir`` (Playwright's own browser
+    download is not used: it cannot be fetched here; ``make test`` installs Debian's ``chromium``)."""
+    if not Path(CHROMIUM).exists():
+        raise AssertionError(f"{CHROMIUM} is missing: apt-get install chromium (make test installs it)")
+    return playwright.chromium.launch_persistent_context(
+        str(user_data_dir), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+        viewport={"width": width, "height": height})
