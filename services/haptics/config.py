@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from t2h.services.runtime.config import Frozen, SensorIds, ServiceSettings
 
@@ -45,7 +45,6 @@ class HapticsConfig(Frozen):
                                                                  "pressed for the calibration guard [0,1]")
     robot_state_max_age_ms: float = Field(
         500.0, gt=0, description="an older robot state is not used by the calibration guard [ms]")
-
 
     @field_validator("sensor_serials")
     @classmethod
