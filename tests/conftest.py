@@ -1,6 +1,7 @@
 """Fixtures: an in-process Zenoh router on a free loopback port, client sessions, settings builders."""
 from __future__ import annotations
 
+import os
 import time
 
 import pytest
@@ -11,6 +12,18 @@ from t2h.services.runtime.service import open_session
 from t2h.services.tools.router import RouterConfig, router_config
 
 from .util import free_port
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _session_state_dir(tmp_path_factory):
+    """The same for processes that module- or session-scoped fixtures start (before any test's own folder)."""
+    old = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    yield
+    if old is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = old
 
 
 @pytest.fixture(autouse=True)
