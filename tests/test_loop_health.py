@@ -81,6 +81,26 @@ def test_a_loop_within_its_period_reports_no_overrun(make_settings, zsession):
         health.close()
 
 
+def test_a_budget_longer_than_the_wait_is_the_bound(make_settings, zsession):
+    """The bridge wakes for what is due (a few ms at times) but its bound is 50 ms: short waits are not overruns."""
+    class ShortWaits(Service):
+        name = "short_waits"
+
+        def loop(self) -> None:
+            self.passes = 0
+            while not self.wait(0.001, budget_s=1.0):
+                time.sleep(0.01)
+                self.passes += 1
+    health = Collector(zsession, keys.health(ROBOT, "short_waits", "short_waits"), Health)
+    svc = ShortWaits(make_settings(ServiceSettings, "health_rate_hz=10")).start()
+    try:
+        h = wait_until(lambda: (m := health.last()) is not None and svc.passes > 20 and m, 15, what="passes")
+        assert h.counters["loop_overruns"] == 0 and h.latency_ms["loop_worst_cycle_ms"] >= 9.0
+    finally:
+        svc.stop()
+        health.close()
+
+
 def test_cycle_meter_counts_passes_over_their_bound():
     m = CycleMeter(Clock())
     m.end(0.01)  # no pass started yet: nothing

@@ -292,10 +292,11 @@ class Service:
         """Set when the service stops: for the worker threads a service runs beside its loop."""
         return self._stop
 
-    def wait(self, sim_s: float) -> bool:
+    def wait(self, sim_s: float, budget_s: float | None = None) -> bool:
         """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping.
-        The pass since the previous wait is measured for health (a pass over ``sim_s`` is an overrun)."""
-        self._cycle.end(sim_s)
+        The pass since the previous wait is measured for health: a pass longer than ``budget_s``
+        (default ``sim_s``, the loop's wake period) is an overrun."""
+        self._cycle.end(sim_s if budget_s is None else budget_s)
         if self._stop.is_set():
             return True
         self._wake.wait(self.clock.to_wall(sim_s))

@@ -109,7 +109,7 @@ class QuestBridgeService(Service):
             # out), at least every 50 ms; self.wait() also measures each pass for health.
             now = self.sim_ns()
             sim_wait = min(MAX_WAIT_S, (self.core.next_due_ns(now) - now) / 1e9)
-            if self.wait(max(sim_wait, 0.002)):
+            if self.wait(max(sim_wait, 0.002), budget_s=MAX_WAIT_S):  # a pass is due within 50 ms at most
                 break
 
     def step(self) -> None:
