@@ -11,8 +11,9 @@ TEST_STAMP := $(VENV)/.t2h-test
 .PHONY: demo test lint bench venv clean docs toxiproxy
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
-# may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests.
-TEST_DEBS := libegl1 libgl1 openssl iproute2
+# may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests;
+# chromium for the console's browser tests.
+TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium
 # Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
 # fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
 TOXIPROXY := github.com/Shopify/toxiproxy/v2/cmd/server@v2.11.0
@@ -33,10 +34,10 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "[setup] installing$$missing (Debian packages for the tests)"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
-	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
+	  else echo "warning: missing Debian packages$$missing (franky-sim and console browser tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting, simulated-robot and recording extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,record]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot, console and recording extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console,record]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)
