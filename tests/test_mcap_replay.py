@@ -100,3 +100,17 @@ def test_a_plain_replay_keeps_file_order_and_filters():
     r.run()
     assert [k for k, _ in session.log] == [items[0].key, items[1].key, items[3].key]
     assert decode(session.log[0][1], TactileFrame) == items[0].msg and r.published == 3
+
+
+def test_a_recorded_configuration_comes_back_as_the_same_settings():
+    from t2h.services.autonomy.config import AutonomySettings
+    from t2h.services.haptics.config import HapticsSettings
+    from t2h.services.runtime.config import load_settings
+    from t2h.services.tools.replay import service_overrides
+
+    for model, section, sets in ((HapticsSettings, "haptics", ['haptics.sensor_serials.left="D20001"',
+                                                               "haptics.alpha=500", "haptics.compat=authors-code"]),
+                                 (AutonomySettings, "autonomy", ["autonomy.eps_t=0.02", "autonomy.sensors=[\"a\", \"b\"]"])):
+        recorded = load_settings(model, None, sets, env={})
+        again = load_settings(model, None, service_overrides(section, recorded.model_dump(mode="json")), env={})
+        assert getattr(again, section) == getattr(recorded, section)

@@ -69,6 +69,9 @@ DEFAULT_KEYS = ["tactile/**", "haptics/**", "autonomy/**", "robot/**", "sim/**"]
 NOT_REAL_TIME = {"haptics": ["haptics.frame_max_age_ms=600000", "haptics.calibration_timeout_s=600"],
                  "autonomy": ["autonomy.frame_max_age_ms=600000", "autonomy.contact_max_age_ms=600000",
                               "autonomy.robot_max_age_ms=600000", "autonomy.tighten_timeout_ms=600000"]}
+#: Fresh services: nothing read from, or written to, the calibration a real system keeps on disk (a
+#: replay must neither start from it nor overwrite it).
+FRESH = {"haptics": ['haptics.calibration_store=""'], "autonomy": []}
 #: --speed with --services: 0 = no timing at all, each message as soon as the previous one is answered.
 SERVICES_SPEED = 0.0
 #: How the lockstep sees the autonomy finish a step (observation only: no effect on its results).
@@ -158,11 +161,19 @@ def matcher(robot: str, patterns: list[str]):
 
 def service_overrides(section: str, config: dict) -> list[str]:
     """``--set`` items that give a service its recorded table (``haptics.alpha=1000.0`` ...)."""
-    out = []
-    for name, value in (config.get(section) or {}).items():
+    out: list[str] = []
+
+    def walk(prefix: str, value) -> None:
         if value is None:
-            continue
-        out.append(f"{section}.{name}={json.dumps(value)}")
+            return
+        if isinstance(value, dict):  # a table: one --set per leaf (JSON objects are not TOML values)
+            for k, v in value.items():
+                walk(f"{prefix}.{k}", v)
+            return
+        out.append(f"{prefix}={json.dumps(value)}")
+
+    for name, value in (config.get(section) or {}).items():
+        walk(f"{section}.{name}", value)
     return out
 
 
@@ -492,7 +503,7 @@ def run_services(args, source: Source, services: list[str]) -> dict:
                 sets.append("haptics.calibrate_on_start=true")  # nothing in the recording asks for it
             if svc == "autonomy":  # its own copy of the frames, on the other stream (see Replayer)
                 sets += ["autonomy.input=" + ("raw" if frames_jpeg else "jpeg"), *AUTONOMY_ACK]
-            sets += NOT_REAL_TIME[svc]
+            sets += NOT_REAL_TIME[svc] + FRESH[svc]
             sets += [o for o in args.overrides if o.split("=")[0].split(".")[0] in (svc, "log_level")]
             group.start(svc, [svc, *sum((["--set", s] for s in sets), [])])
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))

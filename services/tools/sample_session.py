@@ -39,7 +39,7 @@ ROBOT = "panda"
 GENTLE_AMPLITUDE = 0.655  # the vibration at which a gentle grasp of the grape stops closing (the grape test)
 LIFT_MPS = 0.015
 #: what the live services run with; the replay takes the same from the file's metadata
-HAPTICS = ["haptics.input=jpeg", "haptics.k_noise=30"]
+HAPTICS = ["haptics.input=jpeg", "haptics.k_noise=30", 'haptics.calibration_store=""']
 #: the tightening timeout (a real-time rule) off, so the outcome does not hinge on timing the lockstep
 #: replay does not keep: the autonomy re-references when the gripper shows the tightening, or never
 AUTONOMY = ["autonomy.input=jpeg", "autonomy.tighten_timeout_ms=600000"]
