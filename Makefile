@@ -23,8 +23,8 @@ $(BIN)/python:
 	@$(PYTHON) -m venv $(VENV)
 
 $(DEMO_STAMP): pyproject.toml | $(BIN)/python
-	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib) into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[plot]'
+	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib, mcap) into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[plot,record]'
 	@touch $@
 	@echo "[setup] done: $$(du -sh $(VENV) | cut -f1) in $(VENV)"
 
@@ -36,8 +36,8 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim and console browser tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting, simulated-robot and console extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot, console and recording extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console,record]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)

@@ -41,6 +41,7 @@ from t2h.services.runtime.service import Service
 from . import store
 from .config import HapticsSettings
 from .logic import CalibrationEvent, CalibrationState, HapticsLogic
+from .variation import VariationImages
 
 
 class HapticsService(Service):
@@ -64,6 +65,7 @@ class HapticsService(Service):
         self._last_status_wall = 0.0
         self.feedback_count = 0
         self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
+        self.variation = VariationImages(self, list(cfg.sensors), cfg.variation_rate_hz)
         # The robot state (>= 100 Hz) only matters when a calibration starts: kept raw, decoded then, and
         # it does not wake the loop (which runs on every tactile frame).
         self._robot_raw: tuple[bytes, float] | None = None
@@ -182,6 +184,8 @@ class HapticsService(Service):
                 if use == "rejected":
                     continue
                 new = True
+                if use == "contact":  # a live view's variation image (only while one is watched)
+                    self.variation.offer(sid, self.logic.tracks[sid], img, msg.header.stamp_ns, self.now_ns())
                 out = self.out_contact.get(sid)
                 if use == "contact" and out is not None:
                     t = self.logic.tracks[sid]

@@ -271,6 +271,8 @@ def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grap
         health[h.service] = h
 
     with Experiment(cfg, progress) as exp:
+        if speed <= 1.0:  # the session as MCAP (docs/recording.md); a faster clock would outrun the recorder
+            exp.group.start("record", ["record", str(out / "session.mcap"), "--set", "record.overwrite=true"])
         # Arrival on the experiment's simulated clock, which stamps the frames.
         cols = [Collector(exp.session, keys.haptic_feedback(ROBOT), HapticFeedback, keep=1, on_message=on_feedback,
                           clock=exp.clock.now_ns),
