@@ -69,5 +69,28 @@ def main(argv: list[str] | None = None) -> int:
     return int(module.main(rest) or 0)
 
 
+def exit_now(rc: int) -> None:
+    """End the process with ``rc`` once a command has returned: every service has closed its session
+    and its files by then. The interpreter's own teardown is skipped on purpose: it was seen to
+    block for seconds in the finalizers of Zenoh objects (garbage collection at exit, on a loaded
+    machine), long enough for a launcher's stop timeout to SIGKILL a process that had stopped
+    cleanly."""
+    import logging
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    logging.shutdown()
+    os._exit(rc)
+
+
+def run() -> None:
+    """The process entry point (the ``t2h`` console script and ``python -m t2h``)."""
+    exit_now(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

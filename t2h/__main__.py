@@ -1,7 +1,5 @@
 """``python -m t2h``: the ``t2h`` command (how every child process is started)."""
-import sys
-
-from t2h.services.cli import main
+from t2h.services.cli import run
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

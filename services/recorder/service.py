@@ -317,17 +317,5 @@ def main(argv: list[str] | None = None) -> int:
         service.log.error("nothing arrived on %s (is the system running, on the same router and robot?)",
                           ", ".join(keys.below(settings.robot, p) for p in settings.record.keys))
         rc = 1
-    _exit(rc)
     return rc
 
-
-def _exit(rc: int) -> None:
-    """End the process now: the file is finalised and the session closed. The interpreter's own
-    teardown was seen to block for seconds in a Zenoh object's finalizer (garbage collection at exit,
-    under load), long enough for a launcher's stop timeout to SIGKILL a recorder that had finished."""
-    import logging
-
-    sys.stdout.flush()
-    sys.stderr.flush()
-    logging.shutdown()
-    os._exit(rc)
