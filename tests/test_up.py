@@ -52,9 +52,11 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
         cols = [health, feedback, robot]
         expected = {"sensor", "haptics", "autonomy", "commander", "quest_bridge", "world"}
         wait_until(lambda: expected <= services, timeout=40, what=f"health from {expected} (got {services})")
-        # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
+        # haptics calibrated itself on start, so feedback is live (f ~ 0: the gripper is open). Not exactly 0:
+        # eta is the mean of the per-frame noise maxima, so one noise pixel can pass it in two consecutive
+        # frames (1 px of 76,800 gives f = 0.0019).
         wait_until(lambda: (m := feedback.last()) and m.state == "active", timeout=30, what="calibrated feedback")
-        assert feedback.last().amplitude == 0.0
+        assert feedback.last().amplitude < 0.05
         wait_until(lambda: (m := robot.last()) and m.backend == "kinematic", what="kinematic robot state")
         # the grasp scene: the gripper starts open around the plum, a few mm wider than it
         from t2h.services.sim import objects
