@@ -1,5 +1,5 @@
 """``t2h sensor`` over Zenoh with the sim driver (and test-only drivers that misbehave), the
-``t2h sensor`` process, and the record -> replay round trip."""
+``t2h sensor`` process, the MCAP record -> replay round trip, and old folder recordings."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,6 @@ import signal
 import threading
 import time
 
-import cv2
 import numpy as np
 import pytest
 
@@ -17,7 +16,7 @@ from t2h.services.runtime.images import frame_to_array
 from t2h.services.sensor.config import SensorSettings
 from t2h.services.sensor.drivers.base import RawFrame, TactileDriver
 from t2h.services.sensor.service import SensorService
-from t2h.services.tactile.recording import read_index
+from t2h.services.tactile.recording import RecordingWriter, read_index
 
 from .util import Collector, Proc, wait_until
 
@@ -221,31 +220,55 @@ def test_sensor_process_publishes_and_stops_on_sigterm(router, zsession, tmp_pat
 
 
 def test_record_then_replay_bit_for_bit(router, zsession, make_settings, tmp_path):
-    """Sim frames -> ``t2h record`` (a process) -> folder -> replay driver in the sensor service."""
-    out = tmp_path / "rec"
+    """Sim frames -> ``t2h record`` (a process, MCAP) -> ``t2h replay`` (a process): the replayed frames
+    are the published ones, bit for bit, with their stamps."""
+    out = tmp_path / "rec.mcap"
     col = Collector(zsession, keys.tactile_frames_all(ROBOT), TactileFrame)
-    n = 12
+    env = {"T2H_CONFIG": "", "T2H_ZENOH__CONNECT": json.dumps([router])}
     with running(SensorService(sim_settings(make_settings))):
-        rec = Proc(["record", str(out), "--frames", str(n), "--set", f'zenoh.connect=["{router}"]'],
-                   env={"T2H_CONFIG": ""}, log_path=tmp_path / "record.log")
+        wait_until(lambda: col.count() > 0, timeout=30, what="sim frames")
+        rec = Proc(["record", str(out), "--keys", "tactile/**", "--duration", "2"], env=env,
+                   log_path=tmp_path / "record.log")
         try:
-            wait_until(lambda: not rec.alive(), timeout=30, what="t2h record to finish")
+            wait_until(lambda: not rec.alive(), timeout=40, what="t2h record to record 2 s and stop")
         finally:
             rc = rec.stop()
     col.close()
     assert rc == 0, rec.output()
-    assert "record:" in rec.output()  # progress on stderr
-    rows = read_index(out)
-    published = {s: {m.header.seq: frame_to_array(m) for m in col.for_key(frame_key(s))} for s in ("left", "right")}
-    for s in ("left", "right"):
-        mine = [r for r in rows if r.sensor_id == s]
-        assert len(mine) == n
-        seen = [r for r in mine if r.seq in published[s]]
-        assert len(seen) >= n - 2  # the test's own subscriber saw (nearly) all of them
-        for r in seen:
-            assert np.array_equal(cv2.imread(str(out / r.file), cv2.IMREAD_COLOR), published[s][r.seq])
+    published = {(m.sensor_id, m.header.stamp_ns): frame_to_array(m) for m in col.msgs()}
 
-    # Replay them through the service: the published frames are the recorded ones, bit for bit.
+    replayed = Collector(zsession, keys.tactile_frames_all(ROBOT), TactileFrame)
+    rp = Proc(["replay", str(out), "--keys", "tactile/**", "--speed", "0"], env=env, log_path=tmp_path / "replay.log")
+    try:
+        wait_until(lambda: not rp.alive(), timeout=60, what="t2h replay to finish")
+    finally:
+        assert rp.stop() == 0, rp.output()
+    replayed.close()
+    got = replayed.msgs()
+    assert len(got) >= 20, rp.output()
+    matched = 0
+    for m in got:
+        want = published.get((m.sensor_id, m.header.stamp_ns))
+        if want is not None:  # the test's own subscriber may have missed a few of the originals
+            assert np.array_equal(frame_to_array(m), want)
+            matched += 1
+    assert matched >= len(got) - 4
+
+
+def test_an_old_folder_recording_still_plays_through_the_replay_driver(router, zsession, make_settings, tmp_path):
+    """DIGIT recordings made before MCAP (index.csv + PNGs) are not lost: the sensor's replay driver
+    publishes them, bit for bit, and in recorded order."""
+    out = tmp_path / "rec"
+    n = 12
+    rng = np.random.default_rng(3)
+    frames = {s: [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(n)] for s in ("left", "right")}
+    writer = RecordingWriter(out, meta={"robot": ROBOT})
+    for i in range(n):
+        for s in ("left", "right"):
+            writer.add(s, frames[s][i], 1_000_000_000 + i * 16_666_667, frame_index=i, seq=i)
+    writer.close()
+    rows = read_index(out)
+    assert len(rows) == 2 * n
     replayed = Collector(zsession, keys.tactile_frames_all(ROBOT), TactileFrame)
     settings = make_settings(SensorSettings, "sensor.default.driver=replay", "sensor.default.loop=false",
                              f'sensor.default.path="{out}"', "instance=replay")
@@ -255,29 +278,7 @@ def test_record_then_replay_bit_for_bit(router, zsession, make_settings, tmp_pat
     replayed.close()
     for s in ("left", "right"):
         got = replayed.for_key(frame_key(s))
-        want = [r for r in rows if r.sensor_id == s]
         assert len(got) >= n - 1
-        assert len(want) == n
+        assert [m.frame_index for m in got] == sorted(m.frame_index for m in got)
         for m in got:
-            ref = want[m.frame_index]
-            assert np.array_equal(frame_to_array(m), cv2.imread(str(out / ref.file), cv2.IMREAD_COLOR))
-            if ref.seq in published[s]:
-                assert np.array_equal(frame_to_array(m), published[s][ref.seq])
-
-
-def test_record_stops_on_sigterm_with_a_valid_folder(router, zsession, make_settings, tmp_path):
-    out = tmp_path / "rec"
-    with running(SensorService(sim_settings(make_settings, 'sensor.ids=["left"]'))):
-        rec = Proc(["record", str(out), "--sensors", "left", "--set", f'zenoh.connect=["{router}"]'],
-                   env={"T2H_CONFIG": ""}, log_path=tmp_path / "record.log")
-        try:
-            wait_until(lambda: (out / "index.csv").exists() and len(read_index(out)) >= 5, timeout=30,
-                       what="frames in the recording")
-        finally:
-            rc = rec.stop(signal.SIGTERM)
-    assert rc == 0, rec.output()
-    rows = read_index(out)
-    assert len(rows) >= 5 and all((out / r.file).exists() for r in rows)
-    meta = json.loads((out / "recording.json").read_text())
-    assert meta["sensors"]["left"]["frames"] == len(rows)
-    assert (meta["sensors"]["left"]["width"], meta["sensors"]["left"]["height"]) == (320, 240)
+            assert np.array_equal(frame_to_array(m), frames[s][m.frame_index])

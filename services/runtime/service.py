@@ -84,6 +84,27 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     return conf
 
 
+def close_session(session: zenoh.Session, timeout_s: float = 3.0, what: str = "session") -> bool:
+    """Close a Zenoh session, but give up waiting after ``timeout_s``: on a loaded machine a close was
+    seen to take many seconds (a router with connected clients, finalizers), and a process that has
+    already stopped its work must still exit within its launcher's stop timeout. True if it closed."""
+    done = threading.Event()
+
+    def target() -> None:
+        try:
+            session.close()
+        except Exception:  # closing an already broken session: nothing more to do
+            pass
+        finally:
+            done.set()
+
+    threading.Thread(target=target, name="zenoh-close", daemon=True).start()
+    if not done.wait(timeout_s):
+        log.warning("%s did not close within %.1f s; exiting anyway", what, timeout_s)
+        return False
+    return True
+
+
 def open_session(zc: ZenohConfig) -> zenoh.Session:
     return zenoh.open(zenoh_config(zc))
 
@@ -428,7 +449,7 @@ class Service:
                 pass
             self._token = None
         if self._session_owned and self.session is not None:
-            self.session.close()
+            close_session(self.session, what=f"{self.name}'s Zenoh session")
             self.session = None
 
     def run_forever(self) -> int:

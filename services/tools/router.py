@@ -21,7 +21,7 @@ from pydantic import Field
 
 from t2h.services.runtime.cli import parse_settings, settings_parser, setup_logging
 from t2h.services.runtime.config import Frozen, ServiceSettings
-from t2h.services.runtime.service import apply_credentials
+from t2h.services.runtime.service import apply_credentials, close_session
 
 log = logging.getLogger("t2h.router")
 
@@ -120,6 +120,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         stop.wait()
     finally:
-        session.close()
+        close_session(session, what="the router's session")
     log.info("router stopped")
     return 0
