@@ -12,12 +12,15 @@ from typing import Annotated, Literal
 import pydantic
 from pydantic import Field, field_validator, model_validator
 
-from .codec import Message
+from .codec import Blob, Message
 from .types import Finite, Hand, Id, Quat, Unit, Vec3
 
 #: Bytes per pixel of each raw pixel format.
 PIXEL_FORMATS: dict[str, int] = {"bgr8": 3, "rgb8": 3, "gray8": 1}
 MAX_IMAGE_SIDE = 4096
+#: Largest tactile frame payload accepted [bytes]: a raw 2560x2048 bgr8 frame and its envelope
+#: (a DIGIT's VGA frame is 921,600 bytes).
+MAX_FRAME_BYTES = 16 * 1024 * 1024
 
 
 class Header(pydantic.BaseModel):
@@ -36,10 +39,16 @@ class Header(pydantic.BaseModel):
 
 
 class TactileFrame(Message):
-    """One tactile image. ``encoding="raw"`` for the edge host, ``"jpeg"`` for thin links."""
+    """One tactile image. ``encoding="raw"`` for the edge host, ``"jpeg"`` for thin links.
+
+    Version 2: ``data`` travels after the envelope (:mod:`schemas.codec`, blob framing), so the
+    pixels are copied neither into nor out of msgpack; a decoded frame's ``data`` is a read-only
+    view of the received payload."""
 
     SCHEMA = "t2h.TactileFrame"
-    VERSION = 1
+    VERSION = 2
+    MAX_BYTES = MAX_FRAME_BYTES
+    BLOB = "data"
 
     header: Header
     sensor_id: Id
@@ -48,7 +57,7 @@ class TactileFrame(Message):
     pixel_format: Literal["bgr8", "rgb8", "gray8"] = "bgr8"
     encoding: Literal["raw", "jpeg"] = "raw"
     frame_index: int = Field(default=0, ge=0, description="index of the frame since the driver opened")
-    data: bytes
+    data: Blob
 
     @model_validator(mode="after")
     def _check_size(self) -> "TactileFrame":
@@ -80,10 +89,10 @@ class SensorContact(Message):
 
 
 class HapticFeedback(Message):
-    """Algorithm 2's output: the vibration the operator should feel."""
+    """Algorithm 2's output: the vibration the operator should feel (version 2: ``late_sensors``)."""
 
     SCHEMA = "t2h.HapticFeedback"
-    VERSION = 1
+    VERSION = 2
 
     header: Header
     amplitude: Unit = Field(description="vibration amplitude f, [0,1]")
@@ -94,6 +103,8 @@ class HapticFeedback(Message):
     pattern: Literal["continuous", "slip"] = "continuous"
     frame_stamps_ns: dict[Id, int] = Field(default_factory=dict, description="sensor -> acquisition stamp used")
     stale_sensors: list[Id] = Field(default_factory=list)
+    late_sensors: list[Id] = Field(default_factory=list, description="sensors whose frame of this pair had not "
+                                   "arrived in time: their newest (older) frame was used (haptics.pairing)")
 
 
 class CalibrationRequest(Message):

@@ -202,7 +202,7 @@ def test_kernel_matches_float_reference(compat, seed):
     for s in range(2):
         det, ref_frames, _ = calibrated(rng, compat=compat)
         dets.append(det)
-        refs.append(ref.reference_image(ref_frames))
+        refs.append(ref.reference_image(ref_frames, compat))
         etas.append(det.eta)
     model = ref.ReferenceT2H(refs, etas, c=2, compat=compat)
     for i in range(12):

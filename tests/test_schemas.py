@@ -1,12 +1,14 @@
 """The message contract: round trips, and one typed error for every kind of bad payload."""
 from __future__ import annotations
 
+import struct
+
 import msgpack
 import pytest
 
 from t2h.schemas import keys
 from t2h.schemas import messages as m
-from t2h.schemas.codec import MAX_PAYLOAD_BYTES, DecodeError, decode, encode
+from t2h.schemas.codec import MAX_PAYLOAD_BYTES, DecodeError, blob_head, checked_bytes, decode, encode
 
 H = m.Header(seq=3, stamp_ns=1_700_000_000_000_000_000, source="test")
 
@@ -91,24 +93,91 @@ def test_bad_payloads_raise_one_typed_error(name):
         decode(BAD_PAYLOADS[name], m.SensorContact)
 
 
+def framed(body: dict, blob: bytes, v: int = 2, offset: int | None = None, env_len: int | None = None,
+           pad: bool = True) -> bytes:
+    """A TactileFrame payload built by hand: 0xC1 | envelope length | blob offset | envelope | blob."""
+    env = msgpack.packb({"schema": "t2h.TactileFrame", "v": v, "msg": body}, use_bin_type=True)
+    off = 9 + len(env) if offset is None else offset
+    head = struct.pack("<BII", 0xC1, len(env) if env_len is None else env_len, off)
+    return head + env + bytes(max(0, off - 9 - len(env)) if pad else 0) + blob
+
+
+FRAME_BODY = {"header": {"seq": 0, "stamp_ns": 1, "source": "x"}, "sensor_id": "left", "height": 2, "width": 3,
+              "pixel_format": "bgr8", "encoding": "raw", "frame_index": 0}
+
+
 def test_frame_size_must_match_shape():
     with pytest.raises(ValueError):
         m.TactileFrame(header=H, sensor_id="left", height=2, width=3, data=bytes(17))
-    frame = SAMPLES[0]
-    body = frame.model_dump(mode="python")
-    body["data"] = bytes(5)
-    raw = msgpack.packb({"schema": frame.SCHEMA, "v": 1, "msg": body}, use_bin_type=True)
     with pytest.raises(DecodeError, match="needs 18 bytes"):
-        decode(raw, m.TactileFrame)
-    body["data"] = b"not a jpeg"
-    body["encoding"] = "jpeg"
+        decode(framed(FRAME_BODY, bytes(5)), m.TactileFrame)
     with pytest.raises(DecodeError):
-        decode(msgpack.packb({"schema": frame.SCHEMA, "v": 1, "msg": body}, use_bin_type=True), m.TactileFrame)
+        decode(framed(dict(FRAME_BODY, encoding="jpeg"), b"not a jpeg"), m.TactileFrame)
+    assert decode(framed(FRAME_BODY, bytes(18)), m.TactileFrame).data == bytes(18)
+
+
+def test_frame_pixels_travel_after_the_envelope_and_decode_as_a_view():
+    pixels = bytes(range(18))
+    frame = m.TactileFrame(header=H, sensor_id="left", height=2, width=3, data=pixels)
+    wire = encode(frame)
+    assert wire[0] == 0xC1 and wire.endswith(pixels)
+    back = decode(wire, m.TactileFrame)
+    assert isinstance(back.data, memoryview) and back.data.readonly and back.data.obj is wire  # no copy
+    assert back.data == pixels and bytes(back.data) == pixels and back == frame
+    # a sender may put the pixels at a fixed offset of its buffer and the envelope in front of them
+    head = blob_head(frame, 512)
+    assert len(head) == 512 and decode(head + pixels, m.TactileFrame) == frame
+    with pytest.raises(ValueError, match="does not fit"):
+        blob_head(frame, 20)
+
+
+BAD_FRAMES = {
+    "a version 1 payload (pixels inside the envelope)": msgpack.packb(
+        {"schema": "t2h.TactileFrame", "v": 1, "msg": dict(FRAME_BODY, data=bytes(18))}, use_bin_type=True),
+    "version 1 in the framing": framed(FRAME_BODY, bytes(18), v=1),
+    "pixels inside the envelope too": framed(dict(FRAME_BODY, data=bytes(18)), bytes(18)),
+    "envelope length past the end": framed(FRAME_BODY, bytes(18), env_len=10**6),
+    "blob offset inside the envelope": framed(FRAME_BODY, bytes(18), offset=12),
+    "blob offset past the end": framed(FRAME_BODY, bytes(18), offset=10**6, pad=False),
+    "framing only": b"\xc1\x00\x00",
+    "huge declared envelope": struct.pack("<BII", 0xC1, 2**32 - 1, 2**32 - 1) + b"x" * 32,
+    "garbage envelope": struct.pack("<BII", 0xC1, 4, 13) + b"\xc1\xc1\xc1\xc1" + bytes(18),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_FRAMES))
+def test_bad_frame_payloads_raise_one_typed_error(name):
+    with pytest.raises(DecodeError):
+        decode(BAD_FRAMES[name], m.TactileFrame)
+
+
+def test_every_type_has_a_size_bound_checked_before_copying():
+    assert m.TactileFrame.MAX_BYTES == m.MAX_FRAME_BYTES and m.SensorContact.MAX_BYTES == 64 * 1024
+    big = envelope(body={"header": {"seq": 0, "stamp_ns": 1, "source": "x"}, "sensor_id": "left", "p": 0.5,
+                         "calibrated": True, "pad": "x" * 70_000})
+    with pytest.raises(DecodeError, match="exceeds 65536"):
+        decode(big, m.SensorContact)
+
+    class Payload:  # a transport payload: its length is known without copying it
+        copied = 0
+
+        def __len__(self):
+            return 10**7
+
+        def to_bytes(self):
+            Payload.copied += 1
+            return b""
+
+    with pytest.raises(DecodeError, match="exceeds"):
+        checked_bytes(Payload(), m.SensorContact)
+    assert Payload.copied == 0
 
 
 def test_oversize_payload_rejected_without_parsing():
     with pytest.raises(DecodeError, match="exceeds"):
         decode(b"\x00" * (MAX_PAYLOAD_BYTES + 1), m.TactileFrame)
+    with pytest.raises(DecodeError, match="exceeds"):
+        decode(b"\x00" * (m.MAX_FRAME_BYTES + 1), m.TactileFrame)
 
 
 def test_messages_are_immutable():

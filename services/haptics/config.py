@@ -15,7 +15,16 @@ class HapticsConfig(Frozen):
     k_noise: int = Field(100, ge=1, le=100000, description="frames used to tune the noise threshold eta [frames] (paper: K=100)")
     c: int = Field(2, ge=1, le=16, description="consecutive binary images multiplied into V [frames] (paper: c=2)")
     compat: Literal["paper", "authors-code"] = Field(
-        "paper", description="'paper' = Algorithms 1-2 as published; 'authors-code' = the public code's variant")
+        "paper", description="'paper' = Algorithms 1-2 as published; 'authors-code' = the public code's variant "
+                             "(its timing too: one feedback per frame, carrying the p of the frames before it)")
+    pairing: Literal["pairs", "latest"] = Field(
+        "pairs", description="'pairs' = one feedback per frame pair (the sensors' frames within half a frame period "
+                             "of each other by acquisition stamp; a late sensor is used with its newest frame and "
+                             "listed in late_sensors); 'latest' = one feedback per frame of any sensor with every "
+                             "sensor's newest p (sensors at different rates, or without a common clock)")
+    opencv_threads: int = Field(
+        1, ge=0, le=64, description="OpenCV worker threads for Algorithm 1 (0 = OpenCV's default pool; 1 = no pool: "
+                                    "a frame is too small to split, a pool costs CPU without lowering latency)")
     input: Literal["raw", "jpeg"] = Field("raw", description="which tactile stream to read: raw or jpeg")
     frame_max_age_ms: float = Field(
         100.0, gt=0, description="a sensor with no frame for this long is stale: p=0, flagged [ms]")

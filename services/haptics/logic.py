@@ -14,9 +14,16 @@ pattern's timing) are decided, and tested, without a bus.
   meanings: calibrating or never calibrated -> f = 0; a sensor without a frame for longer than
   ``frame_max_age_ms`` counts as p = 0 and is listed as stale; every sensor stale -> f = 0, state
   ``stale``; optionally, an autonomy slip event played as a distinct pulse pattern.
+- :class:`FramePairer`: when a feedback is due (``pairing = "pairs"``): the frames of all sensors
+  that belong together by acquisition stamp (within half a frame period) make one pair, and the
+  pair gives one feedback; a sensor whose frame of the pair has not arrived half a frame period
+  after the pair's first frame is late: the pair is published with its newest (older) frame and
+  names it in ``late_sensors``. :meth:`HapticsLogic.receive` applies the configured timing
+  (``pairs``, ``latest`` or the authors' code's) to each frame.
 """
 from __future__ import annotations
 
+import collections
 import logging
 from dataclasses import dataclass, field
 from typing import Literal
@@ -33,6 +40,8 @@ log = logging.getLogger("t2h.haptics")  # the service's logger: the logic's mess
 NS_PER_MS = 1_000_000
 #: a sensor is flagged ``wrong_shape`` for this long after its last rejected frame [ns]
 WRONG_SHAPE_FLAG_NS = 5_000_000_000
+#: frame period assumed until a sensor's stamps tell (DIGIT QVGA: 60 fps) [ns]
+DEFAULT_FRAME_PERIOD_NS = 16_666_667
 
 
 def ms_to_ns(ms: float) -> int:
@@ -49,6 +58,7 @@ class SensorTrack:
     eta: float | None = None
     p: float = 0.0
     stamp_ns: int | None = None  # acquisition stamp (epoch ns) of the frame p comes from
+    contact_new: bool = False  # p is from a frame whose contact has not been published yet
     last_frame_ns: int | None = None  # arrival of the newest accepted frame
     last_cal_frame_ns: int | None = None  # arrival of the newest frame of the running calibration
     shape: tuple | None = None  # the frames' shape this sensor is calibrated on (None: adopt the next)
@@ -189,6 +199,109 @@ class Feedback:
     pattern: Literal["continuous", "slip"]
     frame_stamps_ns: dict[str, int] = field(default_factory=dict)
     stale_sensors: list[str] = field(default_factory=list)
+    late_sensors: list[str] = field(default_factory=list)
+
+
+@dataclass
+class OpenPair:
+    """The pair being collected: its first frame's stamp (epoch ns) and arrival (monotonic ns)."""
+
+    anchor_ns: int
+    first_arrival_ns: int
+    members: set[str]
+
+
+class FramePairer:
+    """Groups the sensors' frames into pairs by acquisition stamp (see the module docstring).
+
+    A frame joins the open pair when its sensor has no frame in it yet and its stamp is within
+    the tolerance (half the frame period, estimated per sensor from its stamps: the median of the
+    last deltas) of the pair's first frame. Any other frame closes the open pair, incomplete, and
+    opens the next one, unless it belongs to a pair already published (a late frame: it only
+    updates its sensor).
+    """
+
+    def __init__(self, sensors: list[str]):
+        self.open: OpenPair | None = None
+        self.last_anchor_ns: int | None = None
+        self._last_stamp: dict[str, int] = {}
+        self._deltas: dict[str, collections.deque[int]] = {s: collections.deque(maxlen=9) for s in sensors}
+        self._period: dict[str, int] = {}
+
+    def period_ns(self, sensor_id: str) -> int:
+        return self._period.get(sensor_id, DEFAULT_FRAME_PERIOD_NS)
+
+    def tolerance_ns(self) -> int:
+        """Half the shortest frame period of the sensors [ns]."""
+        return min(self._period.values(), default=DEFAULT_FRAME_PERIOD_NS) // 2
+
+    def _learn(self, sensor_id: str, stamp_ns: int, max_gap_ns: int) -> None:
+        last = self._last_stamp.get(sensor_id)
+        self._last_stamp[sensor_id] = stamp_ns
+        if last is not None and 0 < stamp_ns - last <= max_gap_ns:
+            d = self._deltas[sensor_id]
+            d.append(stamp_ns - last)
+            self._period[sensor_id] = sorted(d)[len(d) // 2]
+
+    def frame(self, sensor_id: str, stamp_ns: int, now_ns: int, max_gap_ns: int) -> tuple[OpenPair | None, bool]:
+        """A frame of ``sensor_id`` acquired at ``stamp_ns`` arrived at ``now_ns``: returns the open pair it
+        closes (incomplete: publish it first, before this frame counts) or None, and whether the frame
+        is a member of the open pair (False: a late frame of a pair already published)."""
+        self._learn(sensor_id, stamp_ns, max_gap_ns)
+        tol = self.tolerance_ns()
+        closed = None
+        op = self.open
+        if op is not None:
+            if sensor_id not in op.members and abs(stamp_ns - op.anchor_ns) <= tol:
+                op.members.add(sensor_id)
+                return None, True
+            closed, self.open = op, None
+            self.last_anchor_ns = op.anchor_ns
+        last = self.last_anchor_ns
+        if last is not None and stamp_ns <= last + tol:
+            return closed, False  # belongs to (or is older than) the pair last published
+        self.open = OpenPair(stamp_ns, now_ns, {sensor_id})
+        return closed, True
+
+    def complete(self, expected: set[str]) -> bool:
+        """The open pair has a frame of every expected sensor."""
+        return self.open is not None and expected <= self.open.members
+
+    def due_ns(self) -> int | None:
+        """When the open pair stops waiting for its late sensors (monotonic ns), None if none is open."""
+        return None if self.open is None else self.open.first_arrival_ns + self.tolerance_ns() + 1
+
+    def publish(self) -> OpenPair:
+        """The open pair is published (complete or not): it closes."""
+        op, self.open = self.open, None
+        self.last_anchor_ns = op.anchor_ns
+        return op
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One sensor's p as published on its contact key (less the header)."""
+
+    sensor_id: str
+    p: float
+    eta: float | None
+    stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Publication:
+    """A feedback to publish, with the per-sensor contact values due with it (same rate)."""
+
+    feedback: Feedback
+    contacts: list[Contact]
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """What a frame did: its use, and what to publish now (in order: 0, 1 or 2 publications)."""
+
+    use: "FrameUse"
+    publish: list[Publication]
 
 
 #: What became of a frame: ``rejected`` (wrong shape), ``calibration`` (taken by the running
@@ -205,6 +318,73 @@ class HapticsLogic:
         self.calibrator = Calibrator(cfg, list(self.tracks.values()))
         self.max_age_ns = ms_to_ns(cfg.frame_max_age_ms)
         self._slip_ns: int | None = None
+        #: when a feedback is published: the authors' code's timing, one per frame, or one per pair
+        self.timing = "authors-code" if cfg.compat == "authors-code" else cfg.pairing
+        self.pairer = FramePairer(list(cfg.sensors))
+        self.late_pairs = 0  # pairs published with at least one late sensor
+
+    # ---- when a feedback is due ------------------------------------------------------------------
+    def fresh_sensors(self, now_ns: int) -> set[str]:
+        return {s for s, t in self.tracks.items() if self.fresh(t, now_ns)}
+
+    def receive(self, sensor_id: str, image: np.ndarray, stamp_ns: int, now_ns: int) -> FrameOutcome:
+        """One frame (as :meth:`on_frame`), and the feedback it makes due under the configured timing:
+
+        - ``authors-code``: one per frame, computed *before* the frame counts (the authors' node
+          publishes first and then processes its new frame: the message sent on frame k of a
+          sensor carries that sensor's p of frame k-1);
+        - ``latest``: one per frame, with every sensor's newest p;
+        - ``pairs``: one per pair (:class:`FramePairer`), when the pair's last frame has counted;
+          a frame that closes an incomplete pair first publishes that pair (late sensors named).
+        """
+        t = self.tracks[sensor_id]
+        if t.shape is not None and image.shape != t.shape:
+            return FrameOutcome(self.on_frame(sensor_id, image, stamp_ns, now_ns), [])
+        if self.timing == "authors-code":
+            fb = self.feedback(now_ns)
+            use = self.on_frame(sensor_id, image, stamp_ns, now_ns)
+            return FrameOutcome(use, [Publication(fb, self.take_contacts())])
+        if self.timing == "latest":
+            use = self.on_frame(sensor_id, image, stamp_ns, now_ns)
+            return FrameOutcome(use, [Publication(self.feedback(now_ns), self.take_contacts())])
+        out: list[Publication] = []
+        before = self.fresh_sensors(now_ns)
+        closed, member = self.pairer.frame(sensor_id, stamp_ns, now_ns, self.max_age_ns)
+        if closed is not None:
+            out.append(self._pair(now_ns, closed.members, before))
+        use = self.on_frame(sensor_id, image, stamp_ns, now_ns)
+        if member and self.pairer.complete(self.fresh_sensors(now_ns)):
+            out.append(self._pair(now_ns, self.pairer.publish().members, set()))
+        return FrameOutcome(use, out)
+
+    def poll(self, now_ns: int) -> list[Publication]:
+        """``pairs``: publish the open pair once it is complete (a sensor it waited for went stale) or
+        has waited half a frame period for its late sensors."""
+        if self.timing != "pairs" or self.pairer.open is None:
+            return []
+        expected = self.fresh_sensors(now_ns)
+        if self.pairer.complete(expected) or now_ns >= self.pairer.due_ns():
+            return [self._pair(now_ns, self.pairer.publish().members, expected)]
+        return []
+
+    def next_due_ns(self) -> int | None:
+        """When :meth:`poll` may have something to publish (monotonic ns), or None."""
+        return self.pairer.due_ns() if self.timing == "pairs" else None
+
+    def _pair(self, now_ns: int, members: set[str], expected: set[str]) -> Publication:
+        late = sorted(expected - members)
+        if late:
+            self.late_pairs += 1
+        return Publication(self.feedback(now_ns, late=late), self.take_contacts())
+
+    def take_contacts(self) -> list[Contact]:
+        """The p of every sensor not yet published as contact (one contact per sensor per feedback)."""
+        out = []
+        for t in self.tracks.values():
+            if t.contact_new:
+                t.contact_new = False
+                out.append(Contact(t.sensor_id, t.p, t.eta, t.stamp_ns))
+        return out
 
     # ---- inputs -------------------------------------------------------------------------------
     def on_frame(self, sensor_id: str, image: np.ndarray, stamp_ns: int, now_ns: int) -> FrameUse:
@@ -239,6 +419,7 @@ class HapticsLogic:
         if gap:
             t.detector.reset_history()  # frames before a gap are not "consecutive"
         t.p = t.detector.step(image)
+        t.contact_new = True
         return "contact"
 
     def on_slip(self, now_ns: int) -> None:
@@ -251,8 +432,9 @@ class HapticsLogic:
         """A frame arrived no longer than ``frame_max_age_ms`` ago (exactly that age is still fresh)."""
         return t.last_frame_ns is not None and now_ns - t.last_frame_ns <= self.max_age_ns
 
-    def feedback(self, now_ns: int) -> Feedback:
-        """Algorithm 2 at ``now_ns``: p = mean of p^s (stale sensors count 0), f = log-mapped p."""
+    def feedback(self, now_ns: int, late: list[str] | None = None) -> Feedback:
+        """Algorithm 2 at ``now_ns``: p = mean of p^s (stale sensors count 0), f = log-mapped p;
+        ``late``: the sensors whose newest frame stands in for their frame of the pair."""
         stale, used, ps = [], {}, []
         tracks = list(self.tracks.values())
         for t in tracks:
@@ -286,7 +468,8 @@ class HapticsLogic:
             else:
                 self._slip_ns = None
         return Feedback(amplitude=min(1.0, max(0.0, f)), frequency=self.cfg.frequency if f > 0 else 0.0,
-                        p=min(1.0, p), state=state, pattern=pattern, frame_stamps_ns=used, stale_sensors=stale)
+                        p=min(1.0, p), state=state, pattern=pattern, frame_stamps_ns=used, stale_sensors=stale,
+                        late_sensors=list(late or []))
 
     def flags(self, now_ns: int) -> list[str]:
         """Health flags: ``calibration:<state>``, ``<id>:no_frames``, ``<id>:stale``, ``<id>:wrong_shape``."""

@@ -4,10 +4,16 @@ The Zenoh wiring only; the rules (calibration, stale sensors, the feedback value
 :mod:`.logic`, driven here with the service clock's monotonic time.
 
 Inputs: the tactile frames of every configured sensor (latest value each, max age
-``frame_max_age_ms``), calibration requests (subscriber and queryable), optionally the autonomy's
-slip events. Outputs: the haptic feedback (on every processed frame, and at ``idle_rate_hz`` when
-no frames come so the controller is told to stop), per-sensor contact, calibration status (on
-every change, at most ``status_rate_hz`` while calibrating, and once a second for late joiners).
+``frame_max_age_ms``; JPEG frames only when ``input = "jpeg"``, bounded before decoding),
+calibration requests (subscriber and queryable), optionally the autonomy's slip events. Outputs:
+the haptic feedback (one per frame pair by default, ``pairing``; one per frame with ``pairing =
+"latest"`` or ``compat = "authors-code"``; and at ``idle_rate_hz`` when no frames come so the
+controller is told to stop), per-sensor contact (with each feedback, for the sensors with a new
+frame), calibration status (on every change, at most ``status_rate_hz`` while calibrating, and
+once a second for late joiners).
+
+Frames are taken in arrival order across sensors (pairing needs it); each is a view of its
+received payload (the one copy out of Zenoh), Algorithm 1 runs on it with ``opencv_threads``.
 
 Safe meanings: before the first calibration and while calibrating, f = 0 (state says why); a
 sensor whose frames are stale counts as p = 0 and is listed in ``stale_sensors``; when every sensor
@@ -15,7 +21,6 @@ is stale, f = 0 with state ``stale``.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 
 from t2h.schemas import keys
@@ -29,11 +34,12 @@ from t2h.schemas.messages import (
     TactileFrame,
 )
 from t2h.services.runtime.cli import run_service
-from t2h.services.runtime.images import frame_to_array
+from t2h.services.runtime.images import MAX_JPEG_BYTES, frame_to_array
 from t2h.services.runtime.service import Service
+from t2h.services.tactile.detector import set_opencv_threads
 
 from .config import HapticsSettings
-from .logic import CalibrationEvent, CalibrationState, HapticsLogic
+from .logic import CalibrationEvent, CalibrationState, HapticsLogic, Publication
 
 
 class HapticsService(Service):
@@ -41,10 +47,12 @@ class HapticsService(Service):
 
     def setup(self) -> None:
         cfg = self.cfg = self.settings.haptics
+        set_opencv_threads(cfg.opencv_threads)
         self.logic = HapticsLogic(cfg)
         key_fn = keys.tactile_frame if cfg.input == "raw" else keys.tactile_jpeg
         max_age = cfg.frame_max_age_ms / 1000.0
-        self.frames = {s: self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, max_age)
+        bound = MAX_JPEG_BYTES if cfg.input == "jpeg" else None  # raw: TactileFrame.MAX_BYTES
+        self.frames = {s: self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, max_age, max_bytes=bound)
                        for s in cfg.sensors}
         self.cal_requests = self.requests(keys.calibrate(self.robot), CalibrationRequest)
         self.out_feedback = self.publisher(keys.haptic_feedback(self.robot), keys.FEEDBACK)
@@ -101,49 +109,59 @@ class HapticsService(Service):
         self.on_calibration(self.logic.calibrator.start_if_wanted(self.now_ns()))
 
     # ---- frames -------------------------------------------------------------------------------
-    def process_frames(self) -> bool:
-        new = False
-        for sid, inp in self.frames.items():
-            for rec in inp.take():
-                msg: TactileFrame = rec.msg
-                try:
-                    img = frame_to_array(msg)
-                except DecodeError as exc:
-                    self.decode_error(rec.key, exc)
-                    continue
-                use = self.logic.on_frame(sid, img, msg.header.stamp_ns, self.now_ns(rec.recv_wall))
-                if use == "rejected":
-                    continue
-                new = True
-                out = self.out_contact.get(sid)
-                if use == "contact" and out is not None:
-                    t = self.logic.tracks[sid]
-                    out.put(SensorContact(header=out.header(msg.header.stamp_ns), sensor_id=sid, p=t.p,
-                                          calibrated=True, eta=t.eta, stale=False, c=self.cfg.c,
-                                          compat=self.cfg.compat))
-        return new
+    def process_frames(self) -> None:
+        """Every frame that arrived, oldest first across sensors, through Algorithm 1 and the pairing."""
+        pending = [(rec, sid) for sid, inp in self.frames.items() if inp.pending() for rec in inp.take()]
+        if len(pending) > 1:
+            pending.sort(key=lambda item: item[0].recv_wall)
+        for rec, sid in pending:
+            msg: TactileFrame = rec.msg
+            try:
+                img = frame_to_array(msg, self.cfg.input)
+            except DecodeError as exc:
+                self.decode_error(rec.key, exc)
+                continue
+            outcome = self.logic.receive(sid, img, msg.header.stamp_ns, self.now_ns(rec.recv_wall))
+            for pub in outcome.publish:
+                self.publish(pub, from_frames=True)
 
-    def feedback_message(self) -> HapticFeedback:
-        fb = self.logic.feedback(self.now_ns())
-        return HapticFeedback(header=self.out_feedback.header(), hand=self.cfg.hand, **dataclasses.asdict(fb))
+    def publish(self, pub: Publication, from_frames: bool = False) -> None:
+        fb = pub.feedback
+        msg = HapticFeedback(header=self.out_feedback.header(), hand=self.cfg.hand, amplitude=fb.amplitude,
+                             frequency=fb.frequency, p=fb.p, state=fb.state, pattern=fb.pattern,
+                             frame_stamps_ns=fb.frame_stamps_ns, stale_sensors=fb.stale_sensors,
+                             late_sensors=fb.late_sensors)
+        self.out_feedback.put(msg)
+        self.feedback_count += 1
+        self._last_feedback_wall = time.monotonic()
+        if from_frames and fb.frame_stamps_ns:  # latency of the newest frame in this feedback
+            self.lat.add((self.clock.now_ns() - max(fb.frame_stamps_ns.values())) / 1e6 / self.clock.speed)
+        for c in pub.contacts:
+            out = self.out_contact.get(c.sensor_id)
+            if out is not None:
+                out.put(SensorContact(header=out.header(c.stamp_ns), sensor_id=c.sensor_id, p=c.p, calibrated=True,
+                                      eta=c.eta, stale=False, c=self.cfg.c, compat=self.cfg.compat))
+
+    def wait_s(self, idle_s: float) -> float:
+        """Simulated seconds to wait: the idle period, or less when an open pair falls due."""
+        due = self.logic.next_due_ns()
+        if due is None:
+            return idle_s
+        return min(idle_s, max(0.0, (due - self.now_ns()) / 1e9))
 
     def loop(self) -> None:
         idle = 1.0 / self.cfg.idle_rate_hz
         next_status = 0.0
-        while not self.wait(idle):
+        while not self.wait(self.wait_s(idle)):
             self.handle_requests()
             if self.slips is not None and self.slips.take():
                 self.logic.on_slip(self.now_ns())
-            new = self.process_frames()
+            self.process_frames()
+            for pub in self.logic.poll(self.now_ns()):
+                self.publish(pub)
             self.on_calibration(self.logic.calibrator.step(self.now_ns()))
-            if new or self.clock.age_s(self._last_feedback_wall) >= idle:
-                msg = self.feedback_message()
-                self.out_feedback.put(msg)
-                self.feedback_count += 1
-                self._last_feedback_wall = time.monotonic()
-                if new and msg.frame_stamps_ns:  # latency of the frame that triggered this feedback
-                    newest = max(msg.frame_stamps_ns.values())
-                    self.lat.add((self.clock.now_ns() - newest) / 1e6 / self.clock.speed)
+            if self.clock.age_s(self._last_feedback_wall) >= idle:  # no frames: keep telling the controller
+                self.publish(Publication(self.logic.feedback(self.now_ns()), []))
             self.flags = self.logic.flags(self.now_ns())
             if time.monotonic() >= next_status:  # late joiners learn the calibration state within 1 s
                 next_status = time.monotonic() + self.clock.to_wall(1.0)
@@ -152,7 +170,7 @@ class HapticsService(Service):
         self.finish_queries("failed" if state == "calibrating" else state)
 
     def health_extra(self):
-        c = {"feedback_out": self.feedback_count}
+        c = {"feedback_out": self.feedback_count, "late_pairs": self.logic.late_pairs}
         for t in self.logic.tracks.values():
             c[f"{t.sensor_id}_frames"] = t.frames
             c[f"{t.sensor_id}_shape_rejects"] = t.shape_rejects

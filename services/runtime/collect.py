@@ -12,7 +12,7 @@ import threading
 import time
 from typing import Callable, Generic, TypeVar
 
-from t2h.schemas.codec import DecodeError, Message, decode
+from t2h.schemas.codec import DecodeError, Message, checked_bytes, decode
 
 M = TypeVar("M", bound=Message)
 
@@ -35,7 +35,7 @@ class Collector(Generic[M]):
     def _on(self, sample) -> None:
         t = self._clock()
         try:
-            msg = decode(sample.payload.to_bytes(), self.model)
+            msg = decode(checked_bytes(sample.payload, self.model), self.model)  # bounded before the copy
         except DecodeError:
             self.errors += 1
             return

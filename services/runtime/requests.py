@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, Message, decode
+from t2h.schemas.codec import DecodeError, Message, checked_bytes, decode
 
 if TYPE_CHECKING:
     from .service import Service
@@ -75,12 +75,11 @@ class Requests(Generic[M]):
             if q is None:
                 break
             self.service.counters.inc("msgs_in")
-            raw = q.payload.to_bytes() if q.payload is not None else b""
-            if not raw:
+            if q.payload is None or len(q.payload) == 0:
                 out.append(Request(None, self.key, q))
                 continue
             try:
-                msg = decode(raw, self.model)
+                msg = decode(checked_bytes(q.payload, self.model), self.model)  # bounded before the copy
             except DecodeError as exc:
                 self.service.decode_error(self.key, exc)
                 Request(None, self.key, q).fail(f"bad {self.model.__name__}: {exc}")

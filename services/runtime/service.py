@@ -3,10 +3,12 @@
 A service:
 - opens its Zenoh session from config (or is handed one, for in-process tests),
 - declares a liveliness token ``t2h/<robot>/alive/<service>/<instance>``,
-- declares its inputs: Zenoh callbacks only copy the payload into a bounded buffer and wake the
-  loop (no decoding, no Zenoh calls, no blocking in a callback),
-- runs its loop on its own thread; decoding happens there, and a bad payload is counted, logged
-  (rate-limited) and dropped,
+- declares its inputs: Zenoh callbacks only check the payload's length against its type's bound
+  (an oversize payload is counted and never copied), keep a reference to it in a bounded buffer
+  and wake the loop (no copy, no decoding, no Zenoh calls, no blocking in a callback),
+- runs its loop on its own thread; the one copy out of Zenoh and the decoding happen there, only
+  for the samples the loop takes (an image overwritten by a newer one is never copied), and a bad
+  payload is counted, logged (rate-limited) and dropped,
 - publishes :class:`~schemas.messages.Health` at ``health_rate_hz`` from a second thread,
 - stops cleanly on SIGINT/SIGTERM: loop joined, declarations undeclared, session closed
   (a never-closed Zenoh session hangs the process at exit).
@@ -24,7 +26,7 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar
 import zenoh
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError, Message, decode
+from t2h.schemas.codec import MAX_PAYLOAD_BYTES, DecodeError, Message, decode
 from t2h.schemas.messages import Header, Health
 
 from .clock import Clock, Ticker
@@ -80,38 +82,79 @@ class Received(Generic[M]):
 
 
 class Input(Generic[M]):
-    """One subscribed key. ``latest``: keep the newest sample only; ``fifo``: keep up to ``depth``."""
+    """One subscribed key. ``latest``: keep the newest sample only; ``fifo``: keep up to ``depth``.
 
-    def __init__(self, service: "Service", key: str, model: type[M], qos: keys.QoS, max_age_s: float | None):
+    ``max_bytes``: the largest payload accepted on this key (default: the type's ``MAX_BYTES``),
+    checked on the transport's length before anything is copied; the buffer therefore never holds
+    more than ``depth * max_bytes``. The payload is copied out of Zenoh once, when the loop takes it.
+    """
+
+    def __init__(self, service: "Service", key: str, model: type[M], qos: keys.QoS, max_age_s: float | None,
+                 max_bytes: int | None = None):
         self.service = service
         self.key = key
         self.model = model
         self.max_age_s = max_age_s
+        self.max_bytes = min(max_bytes or model.MAX_BYTES, MAX_PAYLOAD_BYTES)
         self.depth = 1 if qos.buffer == "latest" else qos.depth
         self._raw: collections.deque = collections.deque(maxlen=self.depth)
         self.received = 0
         self.last: Received[M] | None = None
         self._sub: Any = None
+        self.paused = False
 
-    # Runs on a Zenoh thread: copy and wake, nothing else.
+    # Runs on a Zenoh thread: check the length, keep a reference, wake; nothing else.
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload
+        n = len(payload)
+        if n > self.max_bytes or n == 0:
+            self.service.oversize_in(str(sample.key_expr), n, self.max_bytes)
+            return
         if len(self._raw) == self.depth:
             self.service.counters.inc("dropped_in")
-        self._raw.append((sample.payload.to_bytes(), str(sample.key_expr), time.monotonic()))
+        self._raw.append((payload, str(sample.key_expr), time.monotonic()))
         self.received += 1
         self.service._wake.set()
+
+    def _declare(self) -> None:
+        self._sub = self.service.session.declare_subscriber(self.key, self._on_sample)
+
+    def pause(self) -> None:
+        """Stop receiving (undeclare: Zenoh no longer routes the key here) and drop what is buffered;
+        for inputs a service needs only some of the time. ``last`` is kept."""
+        if self.paused:
+            return
+        self.paused = True
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:
+            pass
+        self._raw.clear()
+
+    def resume(self) -> None:
+        """Receive again (declare the subscriber again)."""
+        if not self.paused:
+            return
+        self.paused = False
+        self._declare()
+
+    def pending(self) -> int:
+        """Samples buffered and not taken yet."""
+        return len(self._raw)
 
     def take(self) -> list[Received[M]]:
         """Decode and return every buffered sample (oldest first); bad payloads are dropped."""
         out: list[Received[M]] = []
         while True:
             try:
-                raw, key, t = self._raw.popleft()
+                payload, key, t = self._raw.popleft()
             except IndexError:
                 break
             self.service.counters.inc("msgs_in")
             try:
-                msg = decode(raw, self.model)
+                # The one copy out of Zenoh (zenoh-python offers no view of a payload); a blob
+                # message (image) then keeps a view of these bytes, nothing more is copied.
+                msg = decode(payload.to_bytes(), self.model)
             except DecodeError as exc:
                 self.service.decode_error(key, exc)
                 continue
@@ -179,7 +222,7 @@ class Service:
         self.instance = settings.instance or self.name.replace("-", "_")
         self.clock = Clock(settings.clock.speed, settings.clock.epoch_ns)
         self.log = logging.getLogger(f"t2h.{self.name}")
-        self.counters = Counters("msgs_in", "msgs_out", "decode_errors", "loop_overruns", "dropped_in")
+        self.counters = Counters("msgs_in", "msgs_out", "decode_errors", "loop_overruns", "dropped_in", "oversize_in")
         self.latency: dict[str, LatencyWindow] = {}
         self.flags: list[str] = []  # replaced atomically by the loop; read by the health thread
         self.state = "starting"
@@ -194,12 +237,15 @@ class Service:
         self._threads: list[threading.Thread] = []
         self._started_wall = time.monotonic()
         self._last_decode_log = 0.0
+        self._last_oversize_log = 0.0
         self.error: BaseException | None = None
 
     # ---- declarations (call from setup) -------------------------------------------------------
-    def subscribe(self, key: str, model: type[M], qos: keys.QoS, max_age_s: float | None = None) -> Input[M]:
-        inp: Input[M] = Input(self, key, model, qos, max_age_s)
-        inp._sub = self.session.declare_subscriber(key, inp._on_sample)
+    def subscribe(self, key: str, model: type[M], qos: keys.QoS, max_age_s: float | None = None,
+                  max_bytes: int | None = None) -> Input[M]:
+        """An input on ``key``; ``max_bytes`` bounds its payloads (default: ``model.MAX_BYTES``)."""
+        inp: Input[M] = Input(self, key, model, qos, max_age_s, max_bytes)
+        inp._declare()
         self._inputs.append(inp)
         return inp
 
@@ -230,6 +276,16 @@ class Service:
 
     def latency_window(self, name: str) -> LatencyWindow:
         return self.latency.setdefault(name, LatencyWindow())
+
+    def oversize_in(self, key: str, n: int, limit: int) -> None:
+        """A payload over its key's bound (or empty) arrived: counted and dropped, never copied.
+        Runs on a Zenoh thread: counters and a rate-limited log only."""
+        self.counters.inc("oversize_in")
+        now = time.monotonic()
+        if now - self._last_oversize_log > 1.0:
+            self._last_oversize_log = now
+            self.log.warning("dropped a payload of %d bytes on %s (bound %d; %d so far)", n, key, limit,
+                             self.counters.get("oversize_in"))
 
     def decode_error(self, key: str, exc: Exception) -> None:
         self.counters.inc("decode_errors")
@@ -375,7 +431,8 @@ class Service:
             self.log.exception("teardown of %s failed", self.name)
         for inp in self._inputs:
             try:
-                inp._sub.undeclare()
+                if not inp.paused:
+                    inp._sub.undeclare()
             except Exception:
                 pass
         for out in self._outputs:

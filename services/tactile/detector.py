@@ -8,14 +8,21 @@ keep it as the integer *sum* ``Rsum`` of the N frames, so that
 
     Dbar = mean_c |T_c - R_c| / 255 = sum_c |N*T_c - Rsum_c| / (3 * 255 * N)
 
-is computed exactly with uint16 arithmetic (N <= 85 keeps 3*255*N below 2**16), and
-``Dbar >= eta`` becomes an integer comparison ``S >= thr`` with ``thr`` derived from eta once.
-:mod:`t2h.services.tactile.reference` is the straightforward float implementation the tests compare
-against (same p, bit for bit).
+is an integer ``S`` over a constant (N <= 85 keeps S below 2**16), and ``Dbar >= eta`` becomes the
+comparison ``S >= thr`` with ``thr`` derived from eta once. The integers are held in float32, which
+represents every integer below 2**24 exactly: the result is the integer result, bit for bit, and
+OpenCV's vectorised float paths do the per-pixel channel sum (``cv2.transform``) several times
+faster than any integer path it offers. :mod:`t2h.services.tactile.reference` is the
+straightforward float implementation the tests compare against (same p, bit for bit).
 
-``compat="authors-code"`` reproduces the authors' public code's difference measure: darker-than-
-reference pixels are weighted x0.7 (int32 arithmetic: 10*brighter + 7*darker), and a variation
-ratio under 0.01 % is set to 0. See docs/algorithms.md for every difference.
+``compat="authors-code"`` reproduces the authors' public code: the reference is the per-pixel mean
+truncated to uint8 (their reference image is an 8-bit image), darker-than-reference pixels are
+weighted x0.7 (exact as 10*brighter + 7*darker), and a variation ratio under 0.01 % is set to 0.
+See docs/algorithms.md for every difference.
+
+Threads: the kernel is a handful of passes over one image; splitting them over OpenCV's thread
+pool costs more CPU in hand-offs than it saves on this size (the services call
+:func:`set_opencv_threads` with their ``opencv_threads`` setting, 1 by default).
 """
 from __future__ import annotations
 
@@ -28,6 +35,13 @@ import numpy as np
 
 Compat = Literal["paper", "authors-code"]
 MAX_N = 85
+#: Size of the kernel's float intermediate per row strip [bytes]: small enough to stay in the L2 cache.
+STRIP_BYTES = 256 * 1024
+
+
+def set_opencv_threads(n: int) -> None:
+    """OpenCV's worker threads for this process (0: OpenCV's default pool, one per core)."""
+    cv2.setNumThreads(int(n) if n > 0 else -1)
 
 
 def _frame_view(frame: np.ndarray) -> np.ndarray:
@@ -82,9 +96,18 @@ class VariationDetector:
     def set_reference(self, acc: ReferenceAccumulator) -> None:
         if not acc.done or acc.sum is None:
             raise ValueError("reference accumulator is not complete")
-        self.n = acc.n
-        self.rsum = acc.sum.copy()
-        self._flat_rsum = self.rsum.reshape(self.rsum.shape[0], -1)
+        h, w, ch = acc.sum.shape
+        if self.compat == "authors-code":
+            # Their reference image is 8-bit: the mean truncated (not rounded) to uint8. From here on
+            # R itself is the reference, i.e. N = 1.
+            self.n = 1
+            self.rsum = (acc.sum // acc.n).astype(np.uint8)
+            self._ref8 = self.rsum.reshape(h, w * ch)
+        else:
+            self.n = acc.n
+            self.rsum = acc.sum.copy()
+            self._ref32 = self.rsum.reshape(h, w * ch).astype(np.float32)
+        self._ones = np.ones((1, ch), np.float32)
         self._bufs.clear()
         self._history.clear()
         if self.eta is not None:
@@ -120,49 +143,52 @@ class VariationDetector:
         return t
 
     # ---- kernel -----------------------------------------------------------------------------
+    def _buf(self, name: str, shape: tuple, dtype=np.float32) -> np.ndarray:
+        b = self._bufs.get(name)
+        if b is None:
+            b = self._bufs[name] = np.empty(shape, dtype)
+        return b
+
     def diff_sum(self, frame: np.ndarray) -> np.ndarray:
-        """Integer image S with Dbar = S / scale (uint16 for the paper, int32 for authors-code)."""
+        """Image S (HxW, float32 holding exact integers) with Dbar = S / scale."""
         if self.rsum is None:
             raise RuntimeError("no reference image")
         f = _frame_view(frame)
         if f.shape != self.rsum.shape:
             raise ValueError(f"frame shape {f.shape} does not match the reference {self.rsum.shape}")
         h, w, ch = f.shape
-        if self.compat == "authors-code":
-            d = f.astype(np.int32) * self.n - self.rsum.astype(np.int32)
-            # brighter pixels x1.0, darker pixels x0.7, in tenths to stay integer
-            weighted = np.where(d > 0, d * 10, d * -7)
-            return weighted.sum(axis=2, dtype=np.int32)
-        b = self._bufs
-        if "tn" not in b:
-            b["tn"] = np.empty((h, w * ch), np.uint16)
-            b["s"] = np.empty((h, w), np.uint16)
-        tn = b["tn"]
-        cv2.multiply(f.reshape(h, w * ch), self.n, dst=tn, dtype=cv2.CV_16U)
-        cv2.absdiff(tn, self._flat_rsum, dst=tn)
-        d3 = tn.reshape(h, w, ch)
-        s = b["s"]
-        if ch == 1:
-            s[...] = d3[:, :, 0]
-        else:
-            np.add(d3[:, :, 0], d3[:, :, 1], out=s)
-            for c in range(2, ch):
-                np.add(s, d3[:, :, c], out=s)
+        s = self._buf("s", (h, w))
+        # Row strips whose float intermediate stays in the cache (a VGA frame's would be 3.7 MB).
+        rows = max(1, min(h, STRIP_BYTES // (w * ch * 4)))
+        d_full = self._buf("d", (min(rows, h), w * ch))
+        flat = f.reshape(h, w * ch)
+        for y0 in range(0, h, rows):
+            y1 = min(h, y0 + rows)
+            d = d_full[: y1 - y0]
+            if self.compat == "authors-code":
+                # 10*max(T-R, 0) + 7*max(R-T, 0) per channel: saturating uint8 differences, weighted in float
+                r = self._ref8[y0:y1]
+                cv2.addWeighted(cv2.subtract(flat[y0:y1], r), 10.0, cv2.subtract(r, flat[y0:y1]), 7.0, 0.0,
+                                dst=d, dtype=cv2.CV_32F)
+            else:
+                cv2.multiply(flat[y0:y1], self.n, dst=d, dtype=cv2.CV_32F)  # N*T
+                cv2.absdiff(d, self._ref32[y0:y1], dst=d)  # |N*T - Rsum|
+            if ch == 1:
+                s[y0:y1] = d
+            else:
+                cv2.transform(d.reshape(y1 - y0, w, ch), self._ones, dst=s[y0:y1])  # sum over the channels
         return s
 
     def max_dbar(self, frame: np.ndarray) -> float:
         """max over pixels of Dbar (used to tune eta)."""
         s = self.diff_sum(frame)
-        return float(s.max()) / self._scale()
+        return float(cv2.minMaxLoc(s)[1]) / self._scale()
 
     def binary(self, frame: np.ndarray) -> np.ndarray:
         """B: uint8 mask, 255 where Dbar >= eta."""
         if self.eta is None:
             raise RuntimeError("no noise threshold")
-        s = self.diff_sum(frame)
-        if s.dtype == np.uint16:
-            return cv2.compare(s, self._thr, cv2.CMP_GE)
-        return np.where(s >= self._thr, np.uint8(255), np.uint8(0))
+        return cv2.compare(self.diff_sum(frame), float(self._thr), cv2.CMP_GE)
 
     def step(self, frame: np.ndarray) -> float:
         """Algorithm 1: p (fraction of pixels that changed in the last c frames); updates the history."""

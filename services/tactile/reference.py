@@ -11,9 +11,12 @@ import math
 import numpy as np
 
 
-def reference_image(frames: list[np.ndarray]) -> np.ndarray:
-    """R: the simple average of N frames."""
-    return np.mean(np.stack([f.astype(np.float64) for f in frames]), axis=0)
+def reference_image(frames: list[np.ndarray], compat: str = "paper") -> np.ndarray:
+    """R: the simple average of N frames (the authors' code: that average truncated to uint8)."""
+    mean = np.mean(np.stack([f.astype(np.float64) for f in frames]), axis=0)
+    if compat == "authors-code":
+        return mean.astype(np.uint8).astype(np.float64)  # their reference is an 8-bit image
+    return mean
 
 
 def dbar(frame: np.ndarray, ref: np.ndarray, compat: str = "paper") -> np.ndarray:
