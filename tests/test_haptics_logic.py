@@ -340,3 +340,174 @@ def test_no_slip_pattern_when_not_active():
     rig.logic.on_slip(rig.clock())
     fb = rig.logic.feedback(rig.clock())
     assert (fb.state, fb.pattern, fb.amplitude) == ("uncalibrated", "continuous", 0.0)
+
+
+# ---- when a feedback is published: frame pairs, "latest", the authors' timing ---------------------
+
+T0 = 1_700_000_000_000_000_000  # acquisition stamps (epoch ns)
+
+
+class Pairs:
+    """A calibrated HapticsLogic fed frames with explicit stamps and arrival times (fake clock)."""
+
+    def __init__(self, sensors=SENSORS, **cfg):
+        self.rig = Rig(**cfg) if tuple(sensors) == SENSORS else None
+        self.logic = HapticsLogic(HapticsConfig(sensors=list(sensors), **cfg))
+        self.clock = FakeClock()
+        self.gels = {s: SimGel(80, 60, seed=i) for i, s in enumerate(sensors)}
+
+    def frame(self, sensor: str, k: int, offset_ns: int = 0, arrive_ms: float | None = None):
+        """Frame ``k`` of ``sensor`` (stamp T0 + k periods + offset), arriving now (or ``arrive_ms`` later)."""
+        if arrive_ms is not None:
+            self.clock.advance_ms(arrive_ms)
+        return self.logic.receive(sensor, self.gels[sensor].render(None), T0 + k * PERIOD_NS + offset_ns, self.clock())
+
+    def published(self, outcome) -> list:
+        return [p.feedback for p in outcome.publish]
+
+    def prime(self, right_offset_ns: int = 0) -> None:
+        """Frame -1 of every sensor (a pair): each is fresh, so the next pairs wait for all of them."""
+        for s in self.gels:
+            self.frame(s, -1, offset_ns=right_offset_ns if s == "right" else 0)
+        self.clock.advance_ms(16)
+
+
+def test_one_feedback_per_pair_when_both_frames_are_in():
+    r = Pairs()
+    assert len(r.published(r.frame("left", -1))) == 1  # right never seen: nothing to wait for
+    r.frame("right", -1)
+    r.clock.advance_ms(16)
+    assert r.published(r.frame("left", 0)) == []  # waits for its partner
+    fb = r.published(r.frame("right", 0, offset_ns=1 * MS, arrive_ms=1))
+    assert len(fb) == 1 and fb[0].late_sensors == [] and set(fb[0].frame_stamps_ns) == set(SENSORS)
+    assert fb[0].frame_stamps_ns == {"left": T0, "right": T0 + MS}
+    r.clock.advance_ms(15)
+    assert r.published(r.frame("right", 1)) == []  # either sensor may come first
+    assert len(r.published(r.frame("left", 1, arrive_ms=0.5))) == 1
+
+
+@pytest.mark.parametrize("offset_ns, pair", [
+    (PERIOD_NS // 2, True),       # exactly half a frame period from the pair's first frame: the same pair
+    (PERIOD_NS // 2 + 1, False),  # 1 ns more: not this pair's
+    (-(PERIOD_NS // 2), True),    # earlier stamps count alike
+])
+def test_a_pair_is_within_half_a_frame_period_by_stamp(offset_ns, pair):
+    r = Pairs()
+    r.prime(offset_ns if pair else 0)  # the same phase frame after frame (a camera's steady offset)
+    r.frame("left", 0)
+    out = r.frame("right", 0, offset_ns=offset_ns, arrive_ms=1)
+    fb = r.published(out)
+    assert len(fb) == 1
+    if pair:
+        assert fb[0].late_sensors == [] and fb[0].frame_stamps_ns == {"left": T0, "right": T0 + offset_ns}
+    else:  # right's frame closes the open pair first: published with right's newest (older) frame, named late
+        assert fb[0].late_sensors == ["right"] and fb[0].frame_stamps_ns == {"left": T0, "right": T0 - PERIOD_NS}
+
+
+def test_a_late_sensor_is_used_with_its_newest_frame_and_named():
+    r = Pairs()
+    r.prime()
+    r.frame("left", 0)
+    r.frame("right", 0, arrive_ms=1)  # pair 0 complete
+    r.clock.advance_ms(16)
+    assert r.published(r.frame("left", 1)) == []
+    due = r.logic.next_due_ns()
+    assert due == r.clock() + PERIOD_NS // 2 + 1  # the open pair waits half a frame period
+    r.clock.t_ns = due - 1
+    assert r.logic.poll(r.clock()) == []
+    r.clock.t_ns = due
+    pubs = r.logic.poll(r.clock())
+    assert len(pubs) == 1
+    fb = pubs[0].feedback
+    assert fb.late_sensors == ["right"] and fb.frame_stamps_ns == {"left": T0 + PERIOD_NS, "right": T0}
+    assert r.logic.late_pairs == 1
+    # its frame arrives after all: it belongs to the pair already published (no second message)
+    assert r.published(r.frame("right", 1, arrive_ms=2)) == []
+    assert r.logic.tracks["right"].stamp_ns == T0 + PERIOD_NS  # but it counts for the next pair
+    r.clock.advance_ms(14)
+    r.frame("left", 2)
+    assert len(r.published(r.frame("right", 2, arrive_ms=1))) == 1
+
+
+def test_the_next_frame_of_a_sensor_closes_an_incomplete_pair_first():
+    r = Pairs()
+    r.prime()
+    r.frame("left", 0)
+    r.frame("right", 0, arrive_ms=1)
+    r.frame("left", 1, arrive_ms=16)
+    out = r.frame("left", 2, arrive_ms=2)  # before the deadline (e.g. a burst after a stall)
+    fb = r.published(out)
+    assert len(fb) == 1 and fb[0].late_sensors == ["right"]
+    assert fb[0].frame_stamps_ns["left"] == T0 + PERIOD_NS  # composed before frame 2 counted
+
+
+def test_a_stale_sensor_is_not_waited_for():
+    r = Pairs()
+    r.prime()
+    r.frame("left", 0)
+    r.frame("right", 0, arrive_ms=1)
+    for k in range(1, 10):  # right goes silent: after 100 ms it is stale, pairs are left alone
+        r.clock.advance_ms(16.667)
+        out = r.published(r.frame("left", k))
+        out += [p.feedback for p in r.logic.poll(r.clock() + PERIOD_NS)]
+    r.clock.advance_ms(16.667)
+    fb = r.published(r.frame("left", 10))
+    assert len(fb) == 1 and fb[0].stale_sensors == ["right"] and fb[0].late_sensors == []
+
+
+def test_one_sensor_publishes_per_frame():
+    r = Pairs(sensors=("left",))
+    for k in range(3):
+        r.clock.advance_ms(16)
+        assert len(r.published(r.frame("left", k))) == 1
+
+
+def test_contacts_come_with_the_pair_one_per_sensor():
+    r = Pairs()
+    cal = r.logic.calibrator
+    cal.start([], "test", r.clock())
+    k = 0
+    while cal.state == "calibrating":
+        r.clock.advance_ms(16)
+        r.frame("left", k)
+        r.frame("right", k, arrive_ms=0.5)
+        cal.step(r.clock())
+        k += 1
+    r.clock.advance_ms(16)
+    assert r.frame("left", k).publish == []
+    pubs = r.frame("right", k, arrive_ms=0.5).publish
+    assert [c.sensor_id for c in pubs[0].contacts] == ["left", "right"]
+    assert {c.stamp_ns for c in pubs[0].contacts} == {T0 + k * PERIOD_NS}
+
+
+def test_latest_publishes_every_frame_with_every_sensors_newest_p():
+    r = Pairs(pairing="latest")
+    assert len(r.published(r.frame("left", 0))) == 1
+    fb = r.published(r.frame("right", 0, arrive_ms=1))
+    assert len(fb) == 1 and set(fb[0].frame_stamps_ns) == set(SENSORS)
+    assert r.logic.next_due_ns() is None and r.logic.poll(r.clock()) == []
+
+
+def test_authors_code_publishes_first_then_processes():
+    """Each message on frame k of a sensor carries the p of the frames before it (the authors' node)."""
+    r = Pairs(compat="authors-code", pairing="pairs")  # the authors' timing whatever the pairing
+    cal = r.logic.calibrator
+    cal.start([], "test", r.clock())
+    k = 0
+    while cal.state == "calibrating":
+        r.clock.advance_ms(16)
+        r.frame("left", k)
+        r.frame("right", k)
+        cal.step(r.clock())
+        k += 1
+    contact = SimContact(header=H0, sensor_id="left", depth_m=0.0008, radius_m=0.008)
+    ps = []
+    for j in range(4):
+        r.clock.advance_ms(16)
+        for s in SENSORS:
+            before = {t: r.logic.tracks[t].p for t in SENSORS}
+            out = r.logic.receive(s, r.gels[s].render(contact), T0 + (k + j) * PERIOD_NS, r.clock())
+            fb = out.publish[0].feedback
+            assert fb.amplitude == pytest.approx(authors_amplitude([before["left"], before["right"]]), abs=1e-15)
+            ps.append(r.logic.tracks[s].p)
+    assert ps[-1] > 0.02  # the press was seen, one message later

@@ -23,6 +23,8 @@ class AutonomyConfig(Frozen):
     robot_max_age_ms: float = Field(100.0, gt=0, description="robot state older than this is stale [ms]")
     tighten_timeout_ms: float = Field(1000.0, gt=0, description="re-reference anyway if the tightening is not seen [ms]")
     state_rate_hz: float = Field(10.0, gt=0, le=200, description="state publication rate [Hz]")
+    opencv_threads: int = Field(
+        1, ge=0, le=64, description="OpenCV worker threads for Algorithm 1 (0 = OpenCV's default pool; 1 = no pool)")
 
     @field_validator("sensors")
     @classmethod

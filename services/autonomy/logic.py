@@ -9,7 +9,13 @@ implementation: :class:`VariationDetector` from the tactile library, used here w
 
 :class:`InputWatch` says which inputs are stale: tactile frames, haptics contact and robot state
 each have a max age (default 100 / 150 / 100 ms); an input is stale when its newest sample
-arrived longer ago than that (exactly the max age is still fresh) or never arrived.
+arrived longer ago than that (exactly the max age is still fresh) or never arrived. An input the
+service does not listen to (paused) is not judged; once resumed its age counts from the resume.
+
+Frames are used only while a grasp is referenced or monitored (:attr:`SlipPrevention.wants_frames`):
+the rest of the time (idle, disabled, stale) the service does not even receive them, so an idle
+autonomy decodes nothing of 230 KB per frame; touch is decided on the haptics contact, which is
+computed from the same frames.
 
 States of :class:`SlipPrevention`:
 - ``disabled``: switched off (config, controller button, query);
@@ -66,15 +72,32 @@ class InputWatch:
             self.max_age_ns[f"{s} contact"] = ms_to_ns(contact_max_age_ms)
         self.max_age_ns["robot state"] = ms_to_ns(robot_max_age_ms)
         self.last_ns: dict[str, int | None] = {name: None for name in self.max_age_ns}
+        self.paused: set[str] = set()
+
+    def pause(self, name: str) -> None:
+        """The service stopped listening to ``name``: it is not judged until :meth:`resume`."""
+        self._known(name)
+        self.paused.add(name)
+
+    def resume(self, name: str, now_ns: int) -> None:
+        """Listening again from ``now_ns``: stale if no sample arrives within its max age from now."""
+        self._known(name)
+        self.paused.discard(name)
+        self.last_ns[name] = now_ns
+
+    def _known(self, name: str) -> None:
+        if name not in self.last_ns:
+            raise KeyError(f"unknown input {name!r} (known: {', '.join(self.last_ns)})")
 
     def seen(self, name: str, t_ns: int) -> None:
         """A valid sample of input ``name`` arrived at ``t_ns``."""
-        if name not in self.last_ns:
-            raise KeyError(f"unknown input {name!r} (known: {', '.join(self.last_ns)})")
+        self._known(name)
         last = self.last_ns[name]
         self.last_ns[name] = t_ns if last is None else max(last, t_ns)
 
     def fresh(self, name: str, now_ns: int) -> bool:
+        if name in self.paused:
+            return True  # not listened to: not judged
         last = self.last_ns[name]
         return last is not None and now_ns - last <= self.max_age_ns[name]
 
@@ -131,6 +154,11 @@ class SlipPrevention:
     @property
     def active(self) -> bool:
         return self.state in ("referencing", "monitoring", "tightening")
+
+    @property
+    def wants_frames(self) -> bool:
+        """Frames are used (references, monitoring, the re-references after a tightening)."""
+        return self.enabled and self.active
 
     # ---- control -----------------------------------------------------------------------------
     def set_enabled(self, enabled: bool) -> None:

@@ -11,6 +11,10 @@ slip events, its state (on change and at 10 Hz).
 
 Never acts on stale data: if frames, contact or robot state are older than their max age the
 autonomy deactivates and says so in its state.
+
+Frames are received only while a grasp is referenced or monitored: the frame subscribers are
+undeclared while the autonomy is idle, disabled or stale (Zenoh then routes no frame here at all)
+and declared again when both sensors touch (:attr:`.logic.SlipPrevention.wants_frames`).
 """
 from __future__ import annotations
 
@@ -29,8 +33,9 @@ from t2h.schemas.messages import (
 )
 from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.config import ServiceSettings
-from t2h.services.runtime.images import frame_to_array
+from t2h.services.runtime.images import MAX_JPEG_BYTES, frame_to_array
 from t2h.services.runtime.service import Service
+from t2h.services.tactile.detector import set_opencv_threads
 
 from .config import AutonomySettings
 from .logic import AutonomyParams, InputWatch, SlipPrevention
@@ -46,8 +51,10 @@ class AutonomyService(Service):
         self.logic = SlipPrevention(list(cfg.sensors), params, enabled=cfg.enabled)
         self.watch = InputWatch(list(cfg.sensors), cfg.frame_max_age_ms, cfg.contact_max_age_ms, cfg.robot_max_age_ms)
         key_fn = keys.tactile_frame if cfg.input == "raw" else keys.tactile_jpeg
-        self.frames = {s: self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, cfg.frame_max_age_ms / 1000)
-                       for s in cfg.sensors}
+        set_opencv_threads(cfg.opencv_threads)
+        bound = MAX_JPEG_BYTES if cfg.input == "jpeg" else None  # raw: TactileFrame.MAX_BYTES
+        self.frames = {s: self.subscribe(key_fn(self.robot, s), TactileFrame, keys.IMAGES, cfg.frame_max_age_ms / 1000,
+                                         max_bytes=bound) for s in cfg.sensors}
         self.contacts = {s: self.subscribe(keys.tactile_contact(self.robot, s), SensorContact, keys.STATE,
                                            cfg.contact_max_age_ms / 1000) for s in cfg.sensors}
         self.robot_in = self.subscribe(keys.robot_state(self.robot), RobotState, keys.STATE, cfg.robot_max_age_ms / 1000)
@@ -58,10 +65,22 @@ class AutonomyService(Service):
         self.slips_total = 0
         self._last_state_key = None
         self._last_state_wall = 0.0
+        self.sync_frames()  # idle at start: no frames until a grasp needs them
 
     def now_ns(self, wall: float | None = None) -> int:
         """The logic's time (:meth:`Clock.monotonic_ns`), now or at a ``time.monotonic()`` reading."""
         return self.clock.monotonic_ns(wall)
+
+    def sync_frames(self) -> None:
+        """Receive frames exactly while the logic uses them (see the module docstring)."""
+        want = self.logic.wants_frames
+        for s, inp in self.frames.items():
+            if want and inp.paused:
+                inp.resume()
+                self.watch.resume(f"{s} frames", self.now_ns())
+            elif not want and not inp.paused:
+                inp.pause()
+                self.watch.pause(f"{s} frames")
 
     def apply(self, action: str) -> None:
         enabled = {"enable": True, "disable": False, "toggle": not self.logic.enabled}[action]
@@ -126,7 +145,7 @@ class AutonomyService(Service):
                 if not fresh:
                     continue  # never act on stale data
                 try:
-                    img = frame_to_array(rec.msg)
+                    img = frame_to_array(rec.msg, self.cfg.input)
                 except DecodeError as exc:
                     self.decode_error(rec.key, exc)
                     continue
@@ -139,6 +158,7 @@ class AutonomyService(Service):
                     continue
                 if slip is not None:
                     self.on_slip(slip)
+        self.sync_frames()
         self.answer(queries)
         self.publish_state()
 
@@ -165,7 +185,7 @@ class AutonomyService(Service):
             self.step()
 
     def health_extra(self):
-        return {"slips_total": self.slips_total}, {}
+        return {"slips_total": self.slips_total, "frames_in": sum(i.received for i in self.frames.values())}, {}
 
 
 def control_main(action: str, argv: list[str]) -> int:

@@ -27,7 +27,7 @@ import zenoh
 
 from t2h.schemas import keys
 from t2h.schemas.codec import MAX_PAYLOAD_BYTES, DecodeError, Message, decode
-from t2h.schemas.messages import Header, Health
+from t2h.schemas.messages import MAX_FRAME_BYTES, Header, Health
 
 from .clock import Clock, Ticker
 from .config import ServiceSettings, ZenohConfig, dump
@@ -40,9 +40,17 @@ M = TypeVar("M", bound=Message)
 log = logging.getLogger("t2h")
 
 
+#: Largest message Zenoh reassembles for us [bytes]: the largest payload any input accepts (a
+#: tactile frame) and some room. Zenoh's default (1 GiB) would let any peer make every process
+#: allocate that much for one fragmented message before a size check of ours could run.
+MAX_ZENOH_MESSAGE_BYTES = MAX_FRAME_BYTES + 1024 * 1024
+
+
 def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     """Translate our Zenoh settings into a ``zenoh.Config``."""
     conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
+    if not zc.config_file:  # a deployment's own file decides for itself
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_ZENOH_MESSAGE_BYTES))
     conf.insert_json5("mode", json.dumps(zc.mode))
     if zc.connect:
         conf.insert_json5("connect/endpoints", json.dumps(zc.connect))
@@ -199,6 +207,11 @@ class Output:
 
     def put(self, msg: Message) -> None:
         self._pub.put(msg.encode())
+        self.service.counters.inc("msgs_out")
+
+    def put_payload(self, payload: bytes | bytearray) -> None:
+        """Publish an already encoded message (a sender that built its payload in place)."""
+        self._pub.put(payload)
         self.service.counters.inc("msgs_out")
 
     def matching(self) -> bool:

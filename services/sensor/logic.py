@@ -2,9 +2,11 @@
 
 - :class:`FrozenFrames`: a camera whose firmware hangs keeps handing out the same buffer; a frame
   identical to the previous one is a repeat (never published as new), and ``frozen_after``
-  identical frames in a row mark the camera frozen until the content changes again;
-- :func:`crop_left`: the columns cut from the left of each frame (the authors cut the DIGIT gel's
-  edge: 100 columns at VGA);
+  identical frames in a row mark the camera frozen until the content changes again. A live
+  camera's frames differ almost everywhere (sensor noise), so a sparse sample of pixels decides
+  "different" at once; only frames equal on the sample are compared in full (exact either way);
+- :func:`crop_left` / :func:`crop_left_view`: the columns cut from the left of each frame (the
+  authors cut the DIGIT gel's edge: 100 columns at VGA), as a copy or as a view;
 - :class:`Backoff`: the wait before reopening a failed camera (0.5 s doubling to 5 s).
 """
 from __future__ import annotations
@@ -37,7 +39,7 @@ class FrozenFrames:
         """``(is_repeat, change)``: whether ``image`` repeats the previous frame, and ``"frozen"`` /
         ``"moving"`` when the camera has just become frozen / has just started changing again."""
         prev = self._prev
-        same = prev is not None and prev.shape == image.shape and np.array_equal(prev, image)
+        same = prev is not None and prev.shape == image.shape and _equal(prev, image)
         self._prev = image
         if same:
             self.repeats += 1
@@ -52,14 +54,31 @@ class FrozenFrames:
         return False, "moving" if was_frozen else None
 
 
-def crop_left(image: np.ndarray, px: int) -> np.ndarray:
-    """``image`` without its first ``px`` columns (contiguous, ready to publish); ValueError if
-    nothing would be left."""
+#: pixels of the sample compared before a full comparison (a few µs whatever the frame size)
+SAMPLE_PIXELS = 4096
+
+
+def _equal(a: np.ndarray, b: np.ndarray) -> bool:
+    """Exactly ``np.array_equal(a, b)`` for same-shape frames, usually decided on a sparse sample."""
+    fa, fb = a.reshape(-1), b.reshape(-1)
+    step = max(1, fa.size // SAMPLE_PIXELS)
+    if step > 1 and not np.array_equal(fa[::step], fb[::step]):
+        return False
+    return np.array_equal(fa, fb)
+
+
+def crop_left_view(image: np.ndarray, px: int) -> np.ndarray:
+    """``image`` without its first ``px`` columns, as a view (no copy); ValueError if nothing would be left."""
     if px <= 0:
         return image
     if px >= image.shape[1]:
         raise ValueError(f"crop_left_px={px} leaves nothing of a {image.shape[1]}-px-wide frame")
-    return np.ascontiguousarray(image[:, px:])
+    return image[:, px:]
+
+
+def crop_left(image: np.ndarray, px: int) -> np.ndarray:
+    """``image`` without its first ``px`` columns (contiguous); ValueError if nothing would be left."""
+    return np.ascontiguousarray(crop_left_view(image, px))
 
 
 @dataclass

@@ -4,7 +4,9 @@ The Zenoh wiring and the capture threads. Each sensor's driver is built from its
 (:mod:`.config`, :data:`.drivers.BUILDERS`); each sensor runs its own capture thread: read a frame
 from its driver (blocking, with a timeout), reject repeats (a frozen camera's identical frames are
 never published as new; :mod:`.logic`), optionally crop, then publish the raw frame (and a JPEG
-copy if asked). Read timeouts, frozen frames and driver errors are counted and shown as health
+copy if asked). The pixels are copied once, into the payload (the crop is that copy): each
+channel keeps one payload buffer with the frame's envelope in front of the pixels
+(:func:`~t2h.schemas.codec.blob_head`) and hands it to Zenoh as it is. Read timeouts, frozen frames and driver errors are counted and shown as health
 flags (``left:timeout``, ``right:frozen``). The process ends by itself when every driver has
 finished (replays played once).
 """
@@ -16,6 +18,7 @@ import cv2
 import numpy as np
 
 from t2h.schemas import keys
+from t2h.schemas.codec import blob_head
 from t2h.schemas.messages import SimContact, TactileFrame
 from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.service import Service
@@ -23,7 +26,11 @@ from t2h.services.runtime.service import Service
 from .config import SensorSettings
 from .drivers import ContactSource, DriverContext, make_driver
 from .drivers.base import DriverError, RawFrame
-from .logic import Backoff, FrozenFrames, crop_left
+from .logic import Backoff, FrozenFrames, crop_left_view
+
+#: Where the pixels start in a frame payload [bytes]: room for the framing and the envelope (a
+#: TactileFrame's envelope is under 300 bytes with the longest ids).
+PIXELS_OFFSET = 512
 
 
 def contact_source(service: "SensorService", sensor_id: str, max_age_s: float) -> ContactSource:
@@ -56,6 +63,9 @@ class SensorChannel:
         self.freeze = FrozenFrames(cfg.frozen_after_frames)
         self.timed_out = False
         self.failed: str | None = None
+        self._buf: bytearray | None = None
+        self._buf_view: np.ndarray | None = None
+        self._buf_shape: tuple | None = None
 
     @property
     def repeats(self) -> int:
@@ -80,20 +90,36 @@ class SensorChannel:
             self.service.log.info("sensor %s: frames changing again", self.sensor_id)
         return same
 
+    def payload_buffer(self, shape: tuple) -> tuple[bytearray, np.ndarray]:
+        """This channel's payload buffer for frames of ``shape`` and the view of its pixel part.
+
+        Reused frame after frame: Zenoh has copied a payload by the time ``put`` returns."""
+        if self._buf is None or self._buf_shape != shape:
+            n = int(np.prod(shape))
+            self._buf = bytearray(PIXELS_OFFSET + n)
+            self._buf_view = np.frombuffer(self._buf, np.uint8, n, PIXELS_OFFSET).reshape(shape)
+            self._buf_shape = shape
+        return self._buf, self._buf_view
+
     def publish(self, frame: RawFrame) -> None:
-        img = crop_left(frame.image, self.crop)
+        img = crop_left_view(frame.image, self.crop)
         h, w = img.shape[:2]
         fmt = "bgr8" if img.ndim == 3 else "gray8"
         if self.raw is not None:
+            buf, pixels = self.payload_buffer(img.shape)
+            np.copyto(pixels, img)  # the one copy of the pixels (and the crop)
             msg = TactileFrame(header=self.raw.header(frame.stamp_ns), sensor_id=self.sensor_id, height=h, width=w,
-                               pixel_format=fmt, encoding="raw", frame_index=frame.index, data=img.tobytes())
-            self.raw.put(msg)
+                               pixel_format=fmt, encoding="raw", frame_index=frame.index,
+                               data=memoryview(buf)[PIXELS_OFFSET:])
+            buf[:PIXELS_OFFSET] = blob_head(msg, PIXELS_OFFSET)
+            self.raw.put_payload(buf)
+            img = pixels  # contiguous now: the JPEG encoder reads it as is
         if self.jpeg is not None:
             ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.service.settings.sensor.jpeg_quality])
             if ok:
                 msg = TactileFrame(header=self.jpeg.header(frame.stamp_ns), sensor_id=self.sensor_id, height=h,
                                    width=w, pixel_format=fmt, encoding="jpeg", frame_index=frame.index,
-                                   data=buf.tobytes())
+                                   data=buf)  # the encoder's array, no copy
                 self.jpeg.put(msg)
         self.published += 1
 
