@@ -5,7 +5,7 @@ monitoring, so both take frames), and this process attacks it on every key of th
 (every sensor, hand and service id the stack uses): random bytes of every size up to and beyond
 each key's bound, framed-looking payloads with hostile lengths, for ``rounds`` rounds of
 ``flood_s`` seconds with rests between. The resident memory of every service is sampled
-throughout (the plot). Then the JPEG bomb: a TactileFrame of about 600 bytes whose JPEG declares
+throughout (the plot). Then the JPEG bomb: a TactileFrame of about 800 bytes whose JPEG declares
 16000x16000 pixels, on the raw and the jpeg keys of both sensors; the peak resident memory of
 haptics and autonomy and the longest gap between two feedback messages are reported.
 """

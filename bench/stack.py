@@ -76,9 +76,21 @@ class Stack:
         returns how long that took [s]."""
         app = self.app or self.connect_app()
         t0 = time.monotonic()
-        app.index = 1.0
-        wait_for(lambda: self.feedback.items and self.feedback.items[-1][1].amplitude > amplitude, timeout_s,
-                 "the grasp felt", self.procs)
+
+        def felt() -> bool:
+            return bool(self.feedback.items) and self.feedback.items[-1][1].amplitude > amplitude
+
+        # The trigger acts on its edge; if the commander's watchdog stopped the gripper (a loaded
+        # machine), release and press again, as an operator would.
+        while not felt():
+            app.index = 1.0
+            try:
+                wait_for(felt, 4.0, "the grasp felt", self.procs)
+            except RuntimeError:
+                if time.monotonic() - t0 > timeout_s:
+                    raise
+                app.index = 0.0
+                time.sleep(0.3)
         app.index = 0.0
         return time.monotonic() - t0
 

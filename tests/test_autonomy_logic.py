@@ -319,3 +319,31 @@ def test_tightening_timeout_is_exact(fingers, waited_ms, re_referenced):
     assert pa.state == ("referencing" if re_referenced else "tightening")
     if re_referenced:
         assert "not observed in time" in pa.message
+
+
+# ---- frames only while a grasp needs them ------------------------------------------------------------
+
+
+def test_a_paused_input_is_not_judged_and_counts_from_its_resume():
+    w = InputWatch(["left", "right"], frame_max_age_ms=100)
+    t = 1_000_000_000
+    for name in w.last_ns:
+        w.seen(name, t)
+    w.pause("left frames")
+    assert w.stale(t + 10_000_000_000) == [n for n in w.last_ns if n != "left frames"]
+    w.resume("left frames", t + 10_000_000_000)
+    now = t + 10_000_000_000
+    assert w.fresh("left frames", now + 100_000_000)  # exactly the max age after the resume: fresh
+    assert not w.fresh("left frames", now + 100_000_001)  # 1 ns later, still no frame: stale
+    with pytest.raises(KeyError):
+        w.pause("middle frames")
+
+
+@pytest.mark.parametrize("state, wants", [
+    ("disabled", False), ("idle", False), ("stale", False),
+    ("referencing", True), ("monitoring", True), ("tightening", True),
+])
+def test_frames_are_wanted_only_while_a_grasp_is_referenced_or_monitored(state, wants):
+    pa = SlipPrevention(["left", "right"])
+    pa.state = state
+    assert pa.wants_frames is wants

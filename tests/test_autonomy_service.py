@@ -261,3 +261,30 @@ def test_autonomy_control_commands(router, make_settings):
         svc.stop()
     gone = cli("status", "--timeout", "1")
     assert gone.returncode == 1 and "no autonomy service answered" in gone.stderr
+
+
+def test_idle_autonomy_receives_no_frames_until_a_grasp_needs_them(make_settings, zsession, rig, collectors):
+    """Idle (nothing touching): the frame subscribers are undeclared, nothing of the 60 Hz frames
+    reaches the process; touch on both sensors declares them again and the references are taken."""
+    svc = AutonomyService(make_settings(AutonomySettings, "autonomy.frame_max_age_ms=500",
+                                        "autonomy.contact_max_age_ms=500", "autonomy.robot_max_age_ms=500")).start()
+    state = collectors["state"]
+    try:
+        wait_until(lambda: state.last() is not None and state.last().state == "idle", timeout=10, what="idle")
+        stamped_since(state, state.last().header.stamp_ns, span_ms=500, what="autonomy state")
+        assert all(inp.paused for inp in svc.frames.values())
+        assert sum(inp.received for inp in svc.frames.values()) == 0
+        assert svc.health_message().counters["frames_in"] == 0
+        rig.press(0.0006)
+        wait_until(lambda: state.last().state == "monitoring", timeout=10, what="monitoring")
+        assert not any(inp.paused for inp in svc.frames.values())
+        assert all(inp.received >= 10 for inp in svc.frames.values())  # N = 10 references each
+        rig.allowed = False  # the operator opens the gripper: idle, and the frames stop again
+        wait_until(lambda: state.last().state == "idle", timeout=5, what="idle again")
+        wait_until(lambda: all(inp.paused for inp in svc.frames.values()), timeout=5, what="frames paused")
+        n = sum(inp.received for inp in svc.frames.values())
+        stamped_since(state, time.time_ns(), span_ms=300, what="autonomy state")
+        assert sum(inp.received for inp in svc.frames.values()) == n
+    finally:
+        svc.stop()
+    assert svc.error is None

@@ -192,3 +192,18 @@ def test_drivers_are_built_from_their_tables_without_zenoh(tmp_path):
     frame = built["sim"].read(1.0)
     assert frame is not None and frame.image.shape == (480, 640, 3)
     built["sim"].close()
+
+
+def test_repeat_check_is_exact_even_off_the_sample():
+    """The sparse sample only short-cuts 'different': frames equal on it are compared in full."""
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    ff = FrozenFrames(frozen_after=30)
+    ff.check(a)
+    b = a.copy()
+    b.reshape(-1)[1] ^= 1  # one byte that the sample (every 56th of 230400) does not look at
+    assert ff.check(b) == (False, None)
+    assert ff.check(b.copy()) == (True, None)
+    c = b.copy()
+    c.reshape(-1)[0] ^= 1  # one byte the sample does look at
+    assert ff.check(c) == (False, None)
