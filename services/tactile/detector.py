@@ -145,7 +145,7 @@ class VariationDetector:
     # ---- kernel -----------------------------------------------------------------------------
     def _buf(self, name: str, shape: tuple, dtype=np.float32) -> np.ndarray:
         b = self._bufs.get(name)
-        if b is None:
+        if b is None or b.shape != shape:
             b = self._bufs[name] = np.empty(shape, dtype)
         return b
 
