@@ -36,7 +36,7 @@ from t2h.schemas.messages import ControllerState, HapticFeedback, Header, SimCon
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.launcher import free_port
 from t2h.services.runtime.service import open_session
-from t2h.services.sensor.service import PIXELS_OFFSET
+from t2h.services.sensor.logic import PIXELS_OFFSET
 
 from .common import HealthWatch, Procs, loadavg, ratio, stats, wait_for
 from .quest import FakeQuest

@@ -54,6 +54,9 @@ class FrozenFrames:
         return False, "moving" if was_frozen else None
 
 
+#: Where the pixels start in a frame payload [bytes]: room for the framing and the envelope (a
+#: TactileFrame's envelope is under 300 bytes with the longest ids).
+PIXELS_OFFSET = 512
 #: pixels of the sample compared before a full comparison (a few µs whatever the frame size)
 SAMPLE_PIXELS = 4096
 

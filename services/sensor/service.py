@@ -26,11 +26,7 @@ from t2h.services.runtime.service import Service
 from .config import SensorSettings
 from .drivers import ContactSource, DriverContext, make_driver
 from .drivers.base import DriverError, RawFrame
-from .logic import Backoff, FrozenFrames, crop_left_view
-
-#: Where the pixels start in a frame payload [bytes]: room for the framing and the envelope (a
-#: TactileFrame's envelope is under 300 bytes with the longest ids).
-PIXELS_OFFSET = 512
+from .logic import PIXELS_OFFSET, Backoff, FrozenFrames, crop_left_view
 
 
 def contact_source(service: "SensorService", sensor_id: str, max_age_s: float) -> ContactSource:
