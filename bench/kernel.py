@@ -1,5 +1,9 @@
 """Algorithm 1 per frame, QVGA and VGA: our kernel vs the float reference vs a memory-bandwidth floor.
 
+Two figures for ours: hot loops (the same frames one after the other, everything in the cache:
+comparable with the float reference and the issue's figures) and cold (each frame a fresh buffer
+with other work in between, as the service sees it).
+
 All three in the same process, on the same frames (a simulated DIGIT gel pressed to varying
 depths), in alternating rounds, with the OpenCV thread setting the services use
 (``haptics.opencv_threads``). The kernel is checked bit-exact against the float reference on
@@ -54,6 +58,22 @@ def _per_frame_us(fn, items) -> float:
     return (time.perf_counter() - t0) / len(items) * 1e6
 
 
+_JUNK = np.ones(32 * 1024 * 1024, np.uint8)
+
+
+def _cold_per_frame_us(fn, items) -> float:
+    """As in a service: each frame a fresh buffer (the copy out of Zenoh), other work in between
+    (32 MB touched: nothing of the last frame, the reference or the buffers is left in the cache)."""
+    total = 0.0
+    for f in items:
+        _JUNK[::64] += 1
+        g = f.copy()
+        t0 = time.perf_counter()
+        fn(g)
+        total += time.perf_counter() - t0
+    return total / len(items) * 1e6
+
+
 def run_size(name: str, n_frames: int, rounds: int, bandwidth_gbps: float, compat: str = "paper") -> dict:
     width, height = SIZES[name]
     gel, test = frames(width, height, n_frames)
@@ -81,9 +101,10 @@ def run_size(name: str, n_frames: int, rounds: int, bandwidth_gbps: float, compa
     ref_p = [baseline(f) for f in test]
     exact = ours_p == ref_p
     few = test[: max(4, n_frames // 8)]  # the float reference is slow: fewer frames per round
-    ours_us, ref_us = [], []
+    ours_us, cold_us, ref_us = [], [], []
     for _ in range(rounds):  # alternating, so both see the same machine load
         ours_us.append(_per_frame_us(det.step, test))
+        cold_us.append(_cold_per_frame_us(det.step, test[: max(4, n_frames // 4)]))
         ref_us.append(_per_frame_us(baseline, few))
     bytes_touched = width * height * 3 * (1 + 2) + 2 * width * height
     floor_us = bytes_touched / (bandwidth_gbps * 1e9) * 1e6
@@ -91,6 +112,7 @@ def run_size(name: str, n_frames: int, rounds: int, bandwidth_gbps: float, compa
     out = {
         "frame": f"{width}x{height}x3", "compat": compat, "frames": n_frames, "rounds": rounds,
         "ours_us": {"best": round(best, 1), "median": round(med, 1)},
+        "ours_cold_cache_us": {"best": round(min(cold_us), 1), "median": round(float(np.median(cold_us)), 1)},
         "float_reference_us": {"best": round(min(ref_us), 1), "median": round(float(np.median(ref_us)), 1)},
         "memory_floor_us": round(floor_us, 1), "bytes_touched": bytes_touched,
         "speedup_vs_float": round(float(np.median(ref_us)) / med, 1),
@@ -123,7 +145,8 @@ def run(quick: bool = False) -> dict:
 def rows(res: dict) -> list[tuple[str, str, str]]:
     out = []
     for name, r in res["sizes"].items():
-        out.append((f"kernel {name}", f"{r['ours_us']['median']} us (best {r['ours_us']['best']})",
+        out.append((f"kernel {name}", f"{r['ours_us']['median']} us (best {r['ours_us']['best']}, cold "
+                    f"{r['ours_cold_cache_us']['median']})",
                     f"float {r['float_reference_us']['median']} us ({r['speedup_vs_float']}x), floor "
                     f"{r['memory_floor_us']} us ({r['ratio_to_floor']}x), exact {r['bit_exact']}"))
     return out
