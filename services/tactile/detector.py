@@ -91,6 +91,8 @@ class VariationDetector:
         self._thr = 0
         self._history: collections.deque[np.ndarray] = collections.deque(maxlen=max(c - 1, 0) or None)
         self._bufs: dict[str, np.ndarray] = {}
+        self._ring: list[np.ndarray] = []  # the c binary images, written in turn
+        self._ring_i = 0
 
     # ---- state ------------------------------------------------------------------------------
     def set_reference(self, acc: ReferenceAccumulator) -> None:
@@ -149,18 +151,21 @@ class VariationDetector:
             b = self._bufs[name] = np.empty(shape, dtype)
         return b
 
-    def diff_sum(self, frame: np.ndarray) -> np.ndarray:
-        """Image S (HxW, float32 holding exact integers) with Dbar = S / scale."""
+    def _kernel(self, frame: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+        """Row strip by row strip (the float intermediate stays in the L2 cache: a VGA frame's whole
+        intermediate would be 3.7 MB): S, then either S into the full S image (``mask`` None) or
+        B = S >= thr into ``mask`` (HxW uint8), so S itself never leaves the cache."""
         if self.rsum is None:
             raise RuntimeError("no reference image")
         f = _frame_view(frame)
         if f.shape != self.rsum.shape:
             raise ValueError(f"frame shape {f.shape} does not match the reference {self.rsum.shape}")
         h, w, ch = f.shape
-        s = self._buf("s", (h, w))
-        # Row strips whose float intermediate stays in the cache (a VGA frame's would be 3.7 MB).
         rows = max(1, min(h, STRIP_BYTES // (w * ch * 4)))
-        d_full = self._buf("d", (min(rows, h), w * ch))
+        d_full = self._buf("d", (rows, w * ch))
+        s_full = self._buf("s", (h, w)) if mask is None else None
+        s_strip = self._buf("ss", (rows, w)) if mask is not None and ch > 1 else None
+        thr = float(self._thr)
         flat = f.reshape(h, w * ch)
         for y0 in range(0, h, rows):
             y1 = min(h, y0 + rows)
@@ -174,25 +179,44 @@ class VariationDetector:
                 cv2.multiply(flat[y0:y1], self.n, dst=d, dtype=cv2.CV_32F)  # N*T
                 cv2.absdiff(d, self._ref32[y0:y1], dst=d)  # |N*T - Rsum|
             if ch == 1:
-                s[y0:y1] = d
+                sd = d
             else:
-                cv2.transform(d.reshape(y1 - y0, w, ch), self._ones, dst=s[y0:y1])  # sum over the channels
-        return s
+                sd = s_full[y0:y1] if s_full is not None else s_strip[: y1 - y0]
+                cv2.transform(d.reshape(y1 - y0, w, ch), self._ones, dst=sd)  # sum over the channels
+            if s_full is not None:
+                if ch == 1:
+                    s_full[y0:y1] = d
+            else:
+                cv2.compare(sd, thr, cv2.CMP_GE, dst=mask[y0:y1])
+        return s_full if mask is None else mask
+
+    def diff_sum(self, frame: np.ndarray) -> np.ndarray:
+        """Image S (HxW, float32 holding exact integers) with Dbar = S / scale."""
+        return self._kernel(frame, None)
 
     def max_dbar(self, frame: np.ndarray) -> float:
         """max over pixels of Dbar (used to tune eta)."""
         s = self.diff_sum(frame)
         return float(cv2.minMaxLoc(s)[1]) / self._scale()
 
-    def binary(self, frame: np.ndarray) -> np.ndarray:
-        """B: uint8 mask, 255 where Dbar >= eta."""
+    def binary(self, frame: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """B: uint8 mask, 255 where Dbar >= eta (into ``out`` if given)."""
         if self.eta is None:
             raise RuntimeError("no noise threshold")
-        return cv2.compare(self.diff_sum(frame), float(self._thr), cv2.CMP_GE)
+        f = _frame_view(frame)
+        return self._kernel(f, np.empty(f.shape[:2], np.uint8) if out is None else out)
 
     def step(self, frame: np.ndarray) -> float:
         """Algorithm 1: p (fraction of pixels that changed in the last c frames); updates the history."""
-        b = self.binary(frame)
+        f = _frame_view(frame)
+        # c mask buffers in turn: the one written now is never one of the c - 1 in the history
+        ring = self._ring
+        if not ring or ring[0].shape != f.shape[:2]:
+            ring = self._ring = [np.empty(f.shape[:2], np.uint8) for _ in range(self.c)]
+            self._ring_i = 0
+            self._history.clear()
+        b = self.binary(f, ring[self._ring_i])
+        self._ring_i = (self._ring_i + 1) % self.c
         v = b
         for prev in self._history:
             v = cv2.bitwise_and(v, prev)
