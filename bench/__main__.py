@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         img.mkdir(parents=True, exist_ok=True)
         for path in plots:
             shutil.copy(path, img / f"bench_{path.name}")
-    print(f"results: {out / 'results.json'}; plots: {', '.join(str(x) for x in plots) or 'none (no matplotlib)'}",
+    print(f"results: {out / 'results.json'}; plots: {', '.join(str(x) for x in plots) or 'none'}",
           file=sys.stderr)
     return 1 if failed else 0
 
