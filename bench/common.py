@@ -82,6 +82,19 @@ def rss_mb(pid: int) -> float | None:
     return None if kb is None else round(kb / 1024, 1)
 
 
+def private_mb(pid: int) -> float | None:
+    """Private (anonymous) resident memory [MB]: what the process itself allocated (RssAnon)."""
+    kb = _status_kb(pid, "RssAnon")
+    return None if kb is None else round(kb / 1024, 1)
+
+
+def shared_mb(pid: int) -> float | None:
+    """Resident shared memory [MB] (RssShmem): Zenoh's shared-memory pools of the processes that send
+    to this one, mapped here; bounded by those pools' sizes, given back when they go."""
+    kb = _status_kb(pid, "RssShmem")
+    return None if kb is None else round(kb / 1024, 1)
+
+
 def peak_rss_mb(pid: int) -> float | None:
     """The highest resident memory the process has had [MB] (VmHWM)."""
     kb = _status_kb(pid, "VmHWM")

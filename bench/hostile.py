@@ -4,8 +4,10 @@
 monitoring, so both take frames), and this process attacks it on every key of the key table
 (every sensor, hand and service id the stack uses): random bytes of every size up to and beyond
 each key's bound, framed-looking payloads with hostile lengths, for ``rounds`` rounds of
-``flood_s`` seconds with rests between. The resident memory of every service is sampled
-throughout (the plot). Then the JPEG bomb: a TactileFrame of about 800 bytes whose JPEG declares
+``flood_s`` seconds with rests between. The private resident memory of every service (RssAnon:
+what the process allocated) is sampled throughout (the plot); the shared memory it maps is
+reported apart (RssShmem: the senders' Zenoh shared-memory pools, the attacker's included,
+bounded by their sizes: 16 MiB each by default). Then the JPEG bomb: a TactileFrame of about 800 bytes whose JPEG declares
 16000x16000 pixels, on the raw and the jpeg keys of both sensors; the peak resident memory of
 haptics and autonomy and the longest gap between two feedback messages are reported.
 """
@@ -21,7 +23,7 @@ import numpy as np
 from t2h.schemas import keys
 from t2h.schemas.messages import Header, TactileFrame
 
-from .common import loadavg, peak_rss_mb, rss_mb
+from .common import loadavg, peak_rss_mb, private_mb, rss_mb, shared_mb
 from .stack import Stack
 
 SENSORS = ("left", "right")
@@ -117,6 +119,7 @@ def run(quick: bool = False, log_dir: str = "out/bench/logs/hostile") -> dict:
     res: dict = {"bench": "hostile", "rounds": rounds, "flood_s": flood_s, "rest_s": rest_s,
                  "flood_rate_hz": FLOOD_RATE_HZ, "flood_mb_per_s": FLOOD_BYTES_PER_S / 1e6, "loadavg_start": loadavg()}
     samples: list[dict] = []
+    shared: list[dict] = []
     phases: list[tuple[float, float, str]] = []
     with Stack(log_dir) as st:
         st.connect_app()
@@ -128,7 +131,8 @@ def run(quick: bool = False, log_dir: str = "out/bench/logs/hostile") -> dict:
         def sample() -> None:
             while not stop.wait(0.25):
                 samples.append({"t": round(time.monotonic() - t_base, 2),
-                                **{n: rss_mb(p) for n, p in st.pids.items()}})
+                                **{n: private_mb(p) for n, p in st.pids.items()}})
+                shared.append({n: shared_mb(p) for n, p in st.pids.items()})
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
@@ -180,10 +184,12 @@ def run(quick: bool = False, log_dir: str = "out/bench/logs/hostile") -> dict:
                           for n, m in h.items() if m is not None}
     services = [k for k in samples[0] if k != "t"] if samples else []
     base = {n: np.median([s[n] for s in samples if s["t"] < rest_s and s[n] is not None] or [0]) for n in services}
-    res["rss_mb"] = {n: {"before": round(float(base[n]), 1),
-                         "max": max(s[n] for s in samples if s[n] is not None),
-                         "end": samples[-1][n]} for n in services}
-    res["rss_growth_mb"] = {n: round(res["rss_mb"][n]["end"] - res["rss_mb"][n]["before"], 1) for n in services}
+    res["private_mb"] = {n: {"before": round(float(base[n]), 1),
+                             "max": max(s[n] for s in samples if s[n] is not None),
+                             "end": samples[-1][n]} for n in services}
+    res["private_growth_mb"] = {n: round(res["private_mb"][n]["end"] - res["private_mb"][n]["before"], 1)
+                                for n in services}
+    res["shared_max_mb"] = {n: max((x[n] or 0) for x in shared) for n in services} if shared else {}
     res["samples"] = samples
     res["phases"] = phases
     res["loadavg_end"] = loadavg()
@@ -192,9 +198,9 @@ def run(quick: bool = False, log_dir: str = "out/bench/logs/hostile") -> dict:
 
 def rows(res: dict) -> list[tuple[str, str, str]]:
     out = []
-    for n, r in res["rss_mb"].items():
-        out.append((f"flood {n}", f"RSS {r['before']} -> {r['end']} MB (max {r['max']})",
-                    f"growth {res['rss_growth_mb'][n]} MB"))
+    for n, r in res["private_mb"].items():
+        out.append((f"flood {n}", f"private {r['before']} -> {r['end']} MB (max {r['max']})",
+                    f"growth {res['private_growth_mb'][n]} MB; shared pools mapped <= {res['shared_max_mb'].get(n)} MB"))
     b = res.get("bomb")
     if b:
         out.append(("JPEG bomb", f"peak RSS growth {b['peak_rss_growth_mb']} MB",

@@ -67,7 +67,7 @@ def plot_hostile(res: dict, path: Path, machine: str) -> Path | None:
     for t0, t1, kind in res["phases"]:
         ax.axvspan(t0, t1, color="tab:red" if kind == "flood" else "tab:purple", alpha=0.12)
     ax.set_xlabel("time [s] (red: garbage flood on every key; purple: JPEG bomb)")
-    ax.set_ylabel("resident memory [MB]")
+    ax.set_ylabel("private resident memory (RssAnon) [MB]")
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=8, ncol=2)
     ax.set_title(f"t2h bench hostile: {res['flood_sent']['payloads']} payloads, {res['flood_sent']['mb']} MB "

@@ -8,8 +8,10 @@
   resident memory grows by less than BOMB_BOUND_MB and the feedback keeps coming (no gap over
   STALL_BOUND_S);
 - a garbage flood on every service key (random payloads of every size up to 24 MB, in rounds):
-  every service's resident memory stays within FLOOD_BOUND_MB of its level before the flood, and
-  is flat from round to round (FLAT_BOUND_MB between the first and the last round).
+  every service's private resident memory (RssAnon: what it allocates; the senders' Zenoh
+  shared-memory pools it maps are bounded by their size and not counted) stays within
+  FLOOD_BOUND_MB of its level before the flood, and is flat from round to round (FLAT_BOUND_MB
+  between the first and the last round).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import cv2
 import numpy as np
 import pytest
 
-from t2h.bench.common import peak_rss_mb, rss_mb
+from t2h.bench.common import peak_rss_mb, private_mb
 from t2h.bench.hostile import bomb_frame, flood_keys, garbage_pool
 from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError, decode
@@ -45,8 +47,8 @@ H0 = Header(seq=0, stamp_ns=0, source="test")
 #: the bounds this file holds the services to
 BOMB_BOUND_MB = 50
 STALL_BOUND_S = 1.0
-FLOOD_BOUND_MB = 120
-FLAT_BOUND_MB = 30
+FLOOD_BOUND_MB = 30
+FLAT_BOUND_MB = 15
 
 
 # ---- unit: the checks themselves -----------------------------------------------------------------
@@ -238,7 +240,7 @@ def test_memory_stays_flat_under_a_garbage_flood(router, zsession, tmp_path):
         wait_until(lambda: any(m.state == "active" for m in fb.msgs()[-20:]), timeout=90, what="haptics calibrated")
         time.sleep(2.0)
         pids = {n: p.pid for n, p in procs.items()}
-        before = {n: rss_mb(pid) for n, pid in pids.items()}
+        before = {n: private_mb(pid) for n, pid in pids.items()}
         rng = np.random.default_rng(1)
         pool = garbage_pool(rng)
         pubs = [zsession.declare_publisher(k) for k in flood_keys()]
@@ -250,7 +252,7 @@ def test_memory_stays_flat_under_a_garbage_flood(router, zsession, tmp_path):
                 pubs[int(rng.integers(len(pubs)))].put(payload)
                 time.sleep(0.002 if len(payload) < 100_000 else 0.05)
             time.sleep(1.0)
-            ends.append({n: rss_mb(pid) for n, pid in pids.items()})
+            ends.append({n: private_mb(pid) for n, pid in pids.items()})
         for p in pubs:
             p.undeclare()
         growth = {n: ends[-1][n] - before[n] for n in pids}

@@ -34,7 +34,7 @@ from t2h.schemas.messages import (
 from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.config import ServiceSettings
 from t2h.services.runtime.images import MAX_JPEG_BYTES, frame_to_array
-from t2h.services.runtime.service import Service
+from t2h.services.runtime.service import MAX_ZENOH_MESSAGE_BYTES, Service
 from t2h.services.tactile.detector import set_opencv_threads
 
 from .config import AutonomySettings
@@ -43,6 +43,7 @@ from .logic import AutonomyParams, InputWatch, SlipPrevention
 
 class AutonomyService(Service):
     name = "autonomy"
+    max_message_bytes = MAX_ZENOH_MESSAGE_BYTES  # it takes tactile frames
 
     def setup(self) -> None:
         cfg = self.cfg = self.settings.autonomy

@@ -44,13 +44,17 @@ log = logging.getLogger("t2h")
 #: tactile frame) and some room. Zenoh's default (1 GiB) would let any peer make every process
 #: allocate that much for one fragmented message before a size check of ours could run.
 MAX_ZENOH_MESSAGE_BYTES = MAX_FRAME_BYTES + 1024 * 1024
+#: The same for a service that takes no images (every other message is under 64 KiB; a raw VGA
+#: frame still fits, for tools that record them).
+SMALL_ZENOH_MESSAGE_BYTES = 2 * 1024 * 1024
 
 
-def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
-    """Translate our Zenoh settings into a ``zenoh.Config``."""
+def zenoh_config(zc: ZenohConfig, max_message_bytes: int = MAX_ZENOH_MESSAGE_BYTES) -> zenoh.Config:
+    """Translate our Zenoh settings into a ``zenoh.Config``; Zenoh reassembles at most
+    ``max_message_bytes`` per message (unless a config file says otherwise)."""
     conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
     if not zc.config_file:  # a deployment's own file decides for itself
-        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_ZENOH_MESSAGE_BYTES))
+        conf.insert_json5("transport/link/rx/max_message_size", str(max_message_bytes))
     conf.insert_json5("mode", json.dumps(zc.mode))
     if zc.connect:
         conf.insert_json5("connect/endpoints", json.dumps(zc.connect))
@@ -66,8 +70,8 @@ def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
     return conf
 
 
-def open_session(zc: ZenohConfig) -> zenoh.Session:
-    return zenoh.open(zenoh_config(zc))
+def open_session(zc: ZenohConfig, max_message_bytes: int = MAX_ZENOH_MESSAGE_BYTES) -> zenoh.Session:
+    return zenoh.open(zenoh_config(zc, max_message_bytes))
 
 
 def open_tool_session(zc: ZenohConfig, timeout_s: float) -> zenoh.Session:
@@ -228,6 +232,10 @@ class Service:
     """Base class; subclasses set ``name``, implement :meth:`setup` and :meth:`loop`."""
 
     name = "service"
+    #: Largest message Zenoh reassembles for this service [bytes]: a service that takes tactile
+    #: frames sets :data:`MAX_ZENOH_MESSAGE_BYTES`; the others stay small, so a flood of huge
+    #: messages costs them nothing (each input's own bound is checked on top, see :class:`Input`).
+    max_message_bytes: int = SMALL_ZENOH_MESSAGE_BYTES
 
     def __init__(self, settings: ServiceSettings, session: zenoh.Session | None = None):
         self.settings = settings
@@ -349,7 +357,7 @@ class Service:
 
         def target() -> None:
             try:
-                box["session"] = open_session(zc)
+                box["session"] = open_session(zc, self.max_message_bytes)
             except BaseException as exc:  # handed to the caller
                 box["error"] = exc
 

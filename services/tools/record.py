@@ -32,7 +32,7 @@ from t2h.schemas.messages import TactileFrame
 from t2h.services.runtime.cli import settings_parser, setup_logging
 from t2h.services.runtime.config import ConfigError, Frozen, ServiceSettings, load_settings
 from t2h.services.runtime.images import frame_to_array
-from t2h.services.runtime.service import Service
+from t2h.services.runtime.service import MAX_ZENOH_MESSAGE_BYTES, Service
 from t2h.services.tactile.recording import RecordingWriter
 
 
@@ -67,6 +67,7 @@ def default_folder() -> str:
 
 class RecordService(Service):
     name = "record"
+    max_message_bytes = MAX_ZENOH_MESSAGE_BYTES  # it takes tactile frames (the default is 2 MiB)
 
     def setup(self) -> None:
         cfg = self.settings.record
