@@ -238,10 +238,18 @@ def run(quick: bool = False, log_dir: str = "out/bench/logs/latency") -> dict:
                                                 "wait for its next control cycle (200 Hz)"}
     res["summary"] = summary
     res["loadavg_end"] = loadavg()
+    for v in summary.values():
+        o, f = v["ours"].get("p50"), v["floor"].get("p50")
+        v["added_p50_ms"] = None if o is None or f is None else round(o - f, 3)
     ff = summary["frame_to_feedback"]
     res["targets"] = {"p50_ratio": TARGET_P50_RATIO, "p99_ratio": TARGET_P99_RATIO,
                       "p50_met": ff["ratio_p50"] is not None and ff["ratio_p50"] <= TARGET_P50_RATIO,
                       "p99_met": ff["ratio_p99"] is not None and ff["ratio_p99"] <= TARGET_P99_RATIO}
+    if not quick and not (res["targets"]["p50_met"] and res["targets"]["p99_met"]):
+        res["missed"] = (f"frame -> feedback p50 {ff['ours'].get('p50')} ms = {ff['ratio_p50']}x the floor "
+                         f"(target {TARGET_P50_RATIO}x), p99 {ff['ratio_p99']}x (target {TARGET_P99_RATIO}x): the "
+                         f"service adds {ff['added_p50_ms']} ms at p50 (Algorithm 1, decoding, composing and "
+                         f"publishing), at load {res['loadavg_end']}")
     return res
 
 
