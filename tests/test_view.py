@@ -90,16 +90,21 @@ def test_a_plain_websocket_client_sees_what_zenoh_carries(tmp_path):
         assert chans[img_topic]["schemaName"] == "foxglove.RawImage" and chans[img_topic]["encoding"] == "protobuf"
         assert chans[fb_topic]["schemaName"] == "t2h.HapticFeedback" and chans[fb_topic]["encoding"] == "json"
         assert json.loads(chans[fb_topic]["schema"])["properties"]["amplitude"]
+        # images go with congestion control "drop": this test's own subscriber can miss one the view got;
+        # every image both saw must be the same, and most must be seen by both
         by_stamp = {m.header.stamp_ns: m for m in frames.msgs()}
-        for _, payload in got[img_topic]:
-            img = protowire.read_raw_image(payload)
+        both = [img for img in (protowire.read_raw_image(p) for _, p in got[img_topic]) if img["stamp_ns"] in by_stamp]
+        assert len(both) >= len(got[img_topic]) / 2, (len(both), len(got[img_topic]))
+        for img in both:
             sent = by_stamp[img["stamp_ns"]]
             assert (img["frame_id"], img["width"], img["height"], img["encoding"]) == ("left", sent.width, sent.height,
                                                                                         "bgr8")
             assert img["data"] == sent.data
         by_seq = {m.header.seq: m for m in feedback.msgs()}
-        for _, payload in got[fb_topic]:
-            fb = HapticFeedback.model_validate(json.loads(payload))
+        fbs = [HapticFeedback.model_validate(json.loads(p)) for _, p in got[fb_topic]]
+        seen = [fb for fb in fbs if fb.header.seq in by_seq]
+        assert len(seen) >= len(fbs) / 2, (len(seen), len(fbs))
+        for fb in seen:
             assert fb == by_seq[fb.header.seq]
     finally:
         frames.close()

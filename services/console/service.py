@@ -54,7 +54,7 @@ from t2h.schemas.messages import (
     VariationImage,
 )
 from t2h.services.runtime.cli import run_service
-from t2h.services.runtime.service import Service
+from t2h.services.runtime.service import MAX_ZENOH_MESSAGE_BYTES, Service
 
 from .config import ConsoleConfig, ConsoleSettings
 from .logic import (
@@ -126,6 +126,7 @@ class Page:
 
 
 class ConsoleService(Service):
+    max_message_bytes = MAX_ZENOH_MESSAGE_BYTES  # it takes tactile frames (the default bound is 2 MiB)
     name = "console"
 
     # ---- setup ------------------------------------------------------------------------------

@@ -42,7 +42,7 @@ from t2h.schemas.codec import DecodeError, decode
 from t2h.schemas.messages import Health
 from t2h.services.runtime.cli import settings_parser, setup_logging
 from t2h.services.runtime.config import ConfigError, known_sections, load_settings, settings_model
-from t2h.services.runtime.service import Service
+from t2h.services.runtime.service import MAX_ZENOH_MESSAGE_BYTES, Service
 
 from . import info, mcapfile
 from .channels import payload_type
@@ -84,6 +84,7 @@ def service_configs(config_file: str | None, overrides: list[str]) -> dict[str, 
 
 
 class RecordService(Service):
+    max_message_bytes = MAX_ZENOH_MESSAGE_BYTES  # it takes tactile frames (the default bound is 2 MiB)
     name = "record"
 
     def setup(self) -> None:

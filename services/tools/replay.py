@@ -75,7 +75,8 @@ FRESH = {"haptics": ['haptics.calibration_store=""'], "autonomy": []}
 #: --speed with --services: 0 = no timing at all, each message as soon as the previous one is answered.
 SERVICES_SPEED = 0.0
 #: How the lockstep sees the autonomy finish a step (observation only: no effect on its results).
-AUTONOMY_ACK = ["health_rate_hz=100", "autonomy.state_rate_hz=200"]
+#: (Every frame is handed over and waited for: the autonomy must take them while idle too.)
+AUTONOMY_ACK = ["health_rate_hz=100", "autonomy.state_rate_hz=200", "autonomy.frames_while_idle=true"]
 SERVICE_INPUTS = {"haptics": ["tactile/*/frame", "tactile/*/jpeg", "ctl/haptics/calibrate"],
                   "autonomy": ["tactile/*/frame", "tactile/*/jpeg", "robot/state", "ctl/autonomy/enable"]}
 

@@ -34,7 +34,7 @@ from t2h.schemas.messages import Header, VariationImage
 from t2h.services.recorder import channels
 from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.config import Frozen, ServiceSettings
-from t2h.services.runtime.service import Service
+from t2h.services.runtime.service import MAX_ZENOH_MESSAGE_BYTES, Service
 
 IMAGE_KEYS = (keys.TACTILE_FRAME, keys.TACTILE_JPEG, keys.TACTILE_VARIATION)
 
@@ -64,6 +64,7 @@ def data_keys(robot: str) -> list[str]:
 
 
 class ViewService(Service):
+    max_message_bytes = MAX_ZENOH_MESSAGE_BYTES  # it takes tactile frames (the default bound is 2 MiB)
     name = "view"
 
     def setup(self) -> None:
