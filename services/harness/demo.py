@@ -1,17 +1,27 @@
-"""``t2h demo``: the tactile-to-haptic loop on simulated hardware, as separate processes.
+"""``t2h demo``: the whole loop on simulated hardware, as separate processes, telling the paper's story.
 
-Starts a Zenoh router, the sensor service (sim driver, two DIGIT-like gels), the haptics service
-and a scripted press-and-release of a simulated object (three presses of growing depth), each as
-its own ``t2h`` process on loopback. It calibrates through the haptics service's queryable (as a
-script would), shows progress while it runs, finishes by itself in about a minute, prints a
-summary (frames, calibration, peak f, frame-to-feedback latency p50/p99 measured at the
-receiver) and writes a plot of f over time.
+By default (:func:`run_pa_demo`) the simulated operator does the grape task twice with the same
+seed, partial autonomy (PA) off and then on, through the experiment's runner: a Zenoh router, the
+sensor service (sim driver, two DIGIT-like gels) and haptics for both runs; per run autonomy
+(disabled / enabled), the commander (kinematic robot), the world (the grape on its stem) and the
+operator, each its own ``t2h`` process on loopback, on a clock twice real time. The operator
+(profile ``gentle``) squeezes lightly: enough to hold the grape, not to pull it off its stem, so
+without PA it slides out of the fingers and has to be grasped again, and with PA the slip is
+detected and the grip tightened. Stage lines and a live line from the first second; at the end a
+side-by-side summary and figure (:mod:`.demo_story`): ``demo.png``, ``summary.json``,
+``trace.json``.
+
+``--tactile`` (:func:`run_tactile_demo`): the first, tactile-only demo: router, sensor, haptics and a
+scripted press-and-release of a simulated object (three presses of growing depth); it calibrates
+through the haptics service's queryable, prints a summary (frames, calibration, peak f,
+frame-to-feedback latency p50/p99 measured at the receiver) and plots f over time.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -245,23 +255,105 @@ def print_summary(s: dict) -> None:
     print(f"  plot                {s['plot']}")
 
 
-def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grape", pa: bool = True) -> dict:
-    """The whole teleoperation loop: one run of the paper's task by the scripted experienced operator.
+# ------------------------------------------------------------------------------------------------
+# The default demo: the grape task twice, partial autonomy off and on
+# ------------------------------------------------------------------------------------------------
+#: The demo's simulated operator (see sim_operator.logic.PROFILES): the experienced operator's hands
+#: with a light grip, which holds the grape but cannot pull it off its stem without PA.
+DEMO_PROFILE = "gentle"
+#: Clock speed of the default demo and of --quick (simulated s per wall s).
+DEMO_SPEED, QUICK_SPEED = 2.0, 4.0
+#: Rough simulated task time of each run (for the time-left estimate only) [s].
+EXPECTED_SIM_S = {False: 45.0, True: 30.0}
+#: Wall time to start a run's processes and to stop them again [s] (time-left estimate only).
+RUN_OVERHEAD_S = 4.0
 
-    Every service is its own process over Zenoh (the experiment's runner: router, sensor(sim),
-    haptics, autonomy, commander(kinematic), world, operator); the demo adds a listener for the
-    latency figures and the services' health.
-    """
-    from .experiment.plots import plot_feedback
-    from .experiment.progress import Progress as RunProgress
-    from .experiment.protocol import RunSpec, run_seed
+
+def stage(t0: float, text: str, stream=sys.stderr) -> None:
+    """One progress line with the time since the demo started."""
+    print(f"[{time.monotonic() - t0:5.1f} s] {text}", file=stream, flush=True)
+
+
+class RunsProgress:
+    """The live line during a run (the experiment runner calls :meth:`show` ten times a second):
+    which run, simulated time, f, gripper opening, where the grape is, time left."""
+
+    def __init__(self, t0: float, speed: float, stream=sys.stderr):
+        self.t0, self.speed, self.stream = t0, speed, stream
+        self.tty = stream.isatty()
+        self.rec = None  # the experiment's Recorder, once it exists
+        self.run_no = 0
+        self._last = 0.0
+        self.left_s = sum(EXPECTED_SIM_S.values()) / speed + 2 * RUN_OVERHEAD_S
+
+    def begin(self, run_no: int, pa: bool) -> None:
+        self.run_no = run_no
+        self.left_s = sum(v for k, v in EXPECTED_SIM_S.items() if k >= pa) / self.speed + (3 - run_no) * RUN_OVERHEAD_S
+        self._run_t0 = time.monotonic()
+
+    def grape(self) -> str:
+        r = self.rec
+        if r is None:
+            return ""
+        with r.lock:
+            if r.t_end is not None:
+                return "in the bowl"
+            if r.dropped:
+                return "SLIPPED OUT"
+            if r.slipping:
+                return "sliding"
+            return "held" if r.held else "not held"
+
+    def show(self, spec, sim_s: float, f: float, width: float | None) -> None:
+        el = time.monotonic() - self.t0
+        left = max(0.0, self.left_s - (time.monotonic() - self._run_t0))
+        w = f"{width * 1000:5.1f} mm" if width is not None else "   -    "
+        line = (f"[{el:5.1f} s] run {self.run_no}/2 PA {'on ' if spec.pa else 'off'}  t={sim_s:5.1f} s  "
+                f"f={f:4.2f} {'|' * int(f * 10):<10} opening {w}  grape {self.grape():<11} about {left:3.0f} s left")
+        if self.tty:
+            self.stream.write("\r" + line)
+            self.stream.flush()
+        elif el - self._last >= 5.0:
+            self._last = el
+            print(line, file=self.stream, flush=True)
+
+    def end(self) -> None:
+        if self.tty:
+            self.stream.write("\r" + " " * 110 + "\r")
+            self.stream.flush()
+
+
+def needed_grip_n(obj: str) -> float | None:
+    """The grip force [N] at which the fingers' friction (2 mu F) can pull an attached object off its
+    stem / out of its port (the attachment's pull plus the weight); None for a free object."""
+    from t2h.services.sim import objects
+
+    spec = objects.get(obj)
+    if not spec.attached_at_start:
+        return None
+    return (spec.detach_n + spec.weight_n) / (2.0 * spec.friction)
+
+
+def run_pa_demo(out: Path, seed: int = 0, speed: float = DEMO_SPEED, obj: str = "grape",
+                profile: str = DEMO_PROFILE) -> dict:
+    """The task twice with the same operator and seed, partial autonomy off then on; every service is
+    its own process (the experiment's runner: router, sensor(sim), haptics; per run autonomy,
+    commander(kinematic), world, sim-operator). Writes ``summary.json``, ``trace.json`` and the figure."""
+    from t2h.services.sim import objects
+
+    from .demo_story import outcome, plot_runs, task_steps
+    from .experiment.protocol import RunSpec
     from .experiment.runner import Experiment, RunnerConfig
+    from .sim_operator.logic import get_profile
 
-    cfg = RunnerConfig(speed=speed, out=out, seed=seed, variation=0.0)
-    spec = RunSpec(0, obj, "experienced", "experienced", pa, 0, run_seed(seed, obj, "experienced", pa, 0))
-    progress = RunProgress(1)
+    t0 = time.monotonic()
+    prof = get_profile(profile)
+    cfg = RunnerConfig(speed=speed, out=out, seed=seed, variation=0.0, max_run_s=120.0)
+    progress = RunsProgress(t0, speed)
     lat_ms: list[float] = []
     health: dict[str, Health] = {}
+    runs: dict[str, dict] = {}
+    traces: dict[str, dict] = {}
 
     def on_feedback(m: HapticFeedback, now_ns: int) -> None:
         if m.state == "active" and m.frame_stamps_ns:
@@ -270,93 +362,152 @@ def run_loop_demo(out: Path, seed: int = 0, speed: float = 1.0, obj: str = "grap
     def on_health(h: Health, _t: float) -> None:
         health[h.service] = h
 
+    stage(t0, "starting the Zenoh router, the sensor service (two simulated DIGITs) and the haptics service")
     with Experiment(cfg, progress) as exp:
+        progress.rec = exp.rec
+        stage(t0, "tactile feedback from both sensors is live")
         # Arrival on the experiment's simulated clock, which stamps the frames.
         cols = [Collector(exp.session, keys.haptic_feedback(ROBOT), HapticFeedback, keep=1, on_message=on_feedback,
                           clock=exp.clock.now_ns),
                 Collector(exp.session, keys.health_all(ROBOT), Health, keep=1, on_message=on_health)]
         try:
-            result = exp.run(spec, keep_trace=True)
+            for i, pa in enumerate((False, True)):
+                k = "on" if pa else "off"
+                stage(t0, f"run {i + 1}/2, partial autonomy {k.upper()}: starting autonomy "
+                          f"({'enabled' if pa else 'disabled'}), commander, world ({obj}) and the operator")
+                progress.begin(i + 1, pa)
+                spec = RunSpec(i, obj, profile, "experienced" if prof.experienced else "non-experienced", pa, 0, seed)
+                res = exp.run(spec, keep_trace=True)
+                progress.end()
+                tr = traces[k] = exp.traces[f"{obj}/{k}"]
+                t_last = max([*tr["t_s"], *tr["object_t_s"], 0.0])
+                steps = task_steps(res.operator.get("events", []), t_last)
+                tr["steps"] = [s.__dict__ for s in steps]
+                runs[k] = {
+                    "pa": pa, "result": res.operator.get("result", res.error or "no result"),
+                    "completed": res.success,
+                    # the harness's own trouble (a process died, no result), not the operator's outcome
+                    "error": "" if res.error.startswith("operator:") else res.error,
+                    "duration_s": None if res.duration_s is None else round(res.duration_s, 1),
+                    "drops": res.drops, "slips": res.slips, "tightens": res.tightens,
+                    "slip_onsets": res.slip_onsets, "regrips": int(res.operator.get("regrips", 0)),
+                    "max_slide_mm": round(max(tr["slide_m"] or [0.0]) * 1000, 1),
+                    "min_opening_cm": None if res.min_opening_m is None else round(res.min_opening_m * 100, 2),
+                    "max_grip_force_n": res.max_force_n, "damaged": res.damaged,
+                    "slips_while_closing": sum(1 for t in tr["slip_events_s"]
+                                               if any(s.name == "close" and s.t0_s <= t < s.t1_s for s in steps)),
+                    "wall_s": round(res.wall_s, 1), "exit_codes": res.exit_codes,
+                }
+                runs[k]["outcome"] = tr["outcome"] = outcome(pa, runs[k])
+                stage(t0, f"run {i + 1}/2, partial autonomy {k.upper()}: {runs[k]['outcome']}"
+                          + (f" ({runs[k]['duration_s']} s)" if runs[k]["duration_s"] is not None else ""))
         finally:
             for c in cols:
                 c.close()
-        progress.finished(result)
-        traces = dict(exp.traces)
+        stage(t0, "stopping the router, sensor and haptics")
         codes = exp.close()
     lat = np.array(lat_ms)
+    spec = objects.get(obj)
     summary = {
-        "scenario": f"{obj}, scripted experienced operator, partial autonomy {'on' if pa else 'off'} (SIMULATION)",
-        "success": result.success,
-        "result": result.operator.get("result", result.error or "?"),
-        "duration_s": None if result.duration_s is None else round(result.duration_s, 1),
-        "min_opening_cm": None if result.min_opening_m is None else round(result.min_opening_m * 100, 2),
-        "slips": result.slips,
-        "drops": result.drops,
-        "damaged": result.damaged,
-        "max_grip_force_n": result.max_force_n,
-        "wall_s": round(result.wall_s, 1),
+        "scenario": (f"The {obj} task twice by the same simulated operator ('{profile}': {prof.description}) and "
+                     f"seed {seed}, partial autonomy off then on; clock {speed:g}x real time. SIMULATION"),
+        "object": obj, "profile": profile, "seed": seed, "speed": speed,
+        "runs": runs,
         "latency_frame_to_feedback_ms": {
             "p50": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
             "p99": round(float(np.percentile(lat, 99)), 2) if len(lat) else None,
             "samples": int(len(lat)),
         },
-        "haptics_latency_ms": {k: round(v, 2) for k, v in (health["haptics"].latency_ms.items()
-                                                           if "haptics" in health else {})},
-        "decode_errors": {k: h.counters.get("decode_errors", 0) for k, h in health.items()},
-        "exit_codes": {**result.exit_codes, **codes},
+        "decode_errors": sum(h.counters.get("decode_errors", 0) for h in health.values()),
+        "exit_codes": {**{f"{k}_{n}": c for k, r in runs.items() for n, c in r["exit_codes"].items()}, **codes},
     }
-    plot_path = plot_feedback(traces, out / "feedback.png", obj=obj)
-    summary["plot"] = str(plot_path) if plot_path else None
+    stage(t0, "drawing the figure")
+    title = (f"SIMULATION (not the paper's measurement): the {obj} task by the simulated '{profile}' operator, "
+             f"same seed, partial autonomy off (left) and on (right)")
+    fig = plot_runs(traces, out / "demo.png", title, needed_grip_n(obj), spec.slip_limit_m)
+    summary["figure"] = str(fig)
+    summary["wall_s"] = round(time.monotonic() - t0, 1)
     out.mkdir(parents=True, exist_ok=True)
     (out / "trace.json").write_text(json.dumps(traces) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def print_loop_summary(s: dict) -> None:
-    print(f"\nT2H demo summary: {s['scenario']}")
-    print(f"  result              {s['result']} ({'success' if s['success'] else 'NOT completed'})")
-    print(f"  duration            {s['duration_s']} s (task time, simulated clock; {s['wall_s']} s wall)")
-    print(f"  min gripper opening {s['min_opening_cm']} cm")
-    print(f"  #slip (PA)          {s['slips']}   drops {s['drops']}")
-    print(f"  damage              {'DAMAGED' if s['damaged'] else 'no damage'} (max grip force {s['max_grip_force_n']} N)")
+def _cell(v, unit: str = "", none: str = "-") -> str:
+    return none if v is None else f"{v}{unit}"
+
+
+def print_pa_summary(s: dict) -> None:
+    off, on = s["runs"].get("off"), s["runs"].get("on")
+    print(f"\nT2H demo summary. SIMULATION: simulated operator, sensors, robot and {s['object']}; not the "
+          f"paper's measurements.\n{textwrap.fill(s['scenario'].rsplit('. SIMULATION', 1)[0] + '.', 100)}\n")
+    for k, r in (("OFF", off), ("ON", on)):
+        if r is not None:
+            took = f" after {r['duration_s']} s" if r["duration_s"] is not None else ""
+            print(f"  partial autonomy {k + ':':<4} {r['outcome'].replace('placed', 'placed' + took, 1)}")
+    rows = [
+        ("task time (simulated)", lambda r: _cell(r["duration_s"], " s", "not completed")),
+        ("slipped out of the fingers", lambda r: f"{r['drops']} time{'s' if r['drops'] != 1 else ''}"),
+        ("PA slip detections", lambda r: (f"{r['slips']}" + (f" ({r['slips_while_closing']} while closing)"
+                                                               if r["slips_while_closing"] else "")) if r["pa"] else "-"),
+        ("PA tightenings (1 mm each)", lambda r: f"{r['tightens']}" if r["pa"] else "-"),
+        ("operator's own regrips", lambda r: f"{r['regrips']}"),
+        ("min. gripper opening", lambda r: _cell(r["min_opening_cm"], " cm")),
+        ("max. grip force", lambda r: f"{r['max_grip_force_n']:.2f} N" + (" DAMAGED" if r["damaged"] else "")),
+    ]
+    width = max(len(n) for n, _ in rows) + 2
+    cells = [(name, fn(off) if off else "-", fn(on) if on else "-") for name, fn in rows]
+    colw = max(len("PA off"), *(len(c[1]) for c in cells)) + 4
+    print(f"\n  {'':{width}}{'PA off':<{colw}}PA on")
+    for name, a, b in cells:
+        print(f"  {name:<{width}}{a:<{colw}}{b}")
     lat = s["latency_frame_to_feedback_ms"]
-    print(f"  frame -> feedback   p50 {lat['p50']} ms, p99 {lat['p99']} ms ({lat['samples']} samples, at the receiver)")
-    if s["haptics_latency_ms"]:
-        print(f"  haptics (health)    {s['haptics_latency_ms']}")
-    print(f"  decode errors       {s['decode_errors']}")
-    print(f"  processes exited    {s['exit_codes']}")
-    print(f"  plot                {s['plot']}")
+    print(f"\n  frame -> feedback latency: p50 {lat['p50']} ms, p99 {lat['p99']} ms ({lat['samples']} samples, "
+          "measured at the receiver)")
+    if on and on["slips_while_closing"]:
+        print("  A slip detection while closing is Algorithm 3 reacting to the growing contact: it takes its\n"
+              "  reference at first touch on both sensors, and the contact grows until the operator stops closing.")
+    print(f"  figure: {s['figure']}   summary: {Path(s['figure']).parent / 'summary.json'}   "
+          f"({s['wall_s']} s wall)")
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="t2h demo", description=(
-        "The whole T2H loop on simulated hardware, every service its own process: the scripted experienced\n"
-        "operator picks the grape with partial autonomy on; summary and feedback plot at the end.\n"
+        "The whole T2H loop on simulated hardware, every service its own process: the simulated operator\n"
+        "does the paper's grape task twice with the same seed, partial autonomy off then on, and the demo\n"
+        "draws both runs side by side (f, gripper opening, grip force, slide in the fingers, task phases,\n"
+        "slip detections and tightenings). About a minute. It is a simulation.\n"
         "--tactile runs the first, tactile-only demo (sensor + haptics + a scripted press)."),
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="out/demo", help="folder for the plot, summary.json and process logs")
+    p.add_argument("--out", default="out/demo", help="folder for the figure, summary.json, trace.json and logs")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated sensors, object and operator")
     p.add_argument("--tactile", action="store_true", help="the tactile-only demo (three presses, about a minute)")
-    p.add_argument("--quick", action="store_true", help="shorter: the loop at speed 3 / two shallow presses")
-    p.add_argument("--speed", type=float, default=None, help="clock speed factor of the loop demo (default 1)")
-    p.add_argument("--object", default="grape", help="object of the loop demo (one of the nine)")
-    p.add_argument("--no-pa", action="store_true", help="loop demo without partial autonomy")
+    p.add_argument("--quick", action="store_true",
+                   help=f"shorter: the two runs at clock speed {QUICK_SPEED:g} / two shallow presses")
+    p.add_argument("--speed", type=float, default=None,
+                   help=f"clock speed factor of the two runs (default {DEMO_SPEED:g}; 1 = real time)")
+    p.add_argument("--object", default="grape", help="object of the two runs (one of the nine)")
+    p.add_argument("--profile", default=DEMO_PROFILE, help="the simulated operator (see t2h sim-operator --help)")
     args = p.parse_args(argv)
     out = Path(args.out)
+    print("t2h demo: " + ("the tactile loop: simulated DIGITs pressed three times (SIMULATION)" if args.tactile else
+                          f"the {args.object} task twice, partial autonomy off then on (SIMULATION; about "
+                          f"{'half ' if args.quick else ''}a minute)"), file=sys.stderr, flush=True)
     try:
         if args.tactile:
             summary = run_tactile_demo(out, seed=args.seed, quick=args.quick)
         else:
             from t2h.services.sim import objects
-            try:
-                objects.get(args.object)
-            except ValueError as exc:
-                p.error(str(exc))
-            speed = args.speed if args.speed is not None else (3.0 if args.quick else 1.0)
-            if not 0 < speed <= 100:
-                p.error("--speed must be in (0, 100]")
-            summary = run_loop_demo(out, seed=args.seed, speed=speed, obj=args.object, pa=not args.no_pa)
+
+            from .sim_operator.logic import PROFILES
+            if args.object not in objects.NAMES:
+                p.error(f"--object: one of {', '.join(objects.NAMES)}")
+            if args.profile not in PROFILES:
+                p.error(f"--profile: one of {', '.join(PROFILES)}")
+            speed = args.speed if args.speed is not None else (QUICK_SPEED if args.quick else DEMO_SPEED)
+            if not 0 < speed <= 10:
+                p.error("--speed must be in (0, 10]")
+            summary = run_pa_demo(out, seed=args.seed, speed=speed, obj=args.object, profile=args.profile)
     except KeyboardInterrupt:
         print("\ninterrupted; every process stopped", file=sys.stderr)
         return 130
@@ -365,9 +516,16 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if args.tactile:
         print_summary(summary)
+        bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
+        failed = False
     else:
-        print_loop_summary(summary)
-    bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
+        print_pa_summary(summary)
+        bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
+        failed = any(r["error"] for r in summary["runs"].values())
+        for k, r in summary["runs"].items():
+            if r["error"]:
+                print(f"run PA {k}: {r['error']}", file=sys.stderr)
     if bad:
-        print(f"processes that did not exit cleanly: {bad}", file=sys.stderr)
-    return 1 if bad or not summary.get("success", True) else 0
+        print("processes that did not exit cleanly: " + ", ".join(f"{k} (code {v})" for k, v in bad.items()),
+              file=sys.stderr)
+    return 1 if bad or failed else 0

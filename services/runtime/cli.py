@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import sys
 from typing import Callable
 
@@ -19,21 +20,57 @@ def setup_logging(level: str = "info") -> None:
                         force=True)
 
 
-def settings_parser(prog: str, description: str, settings_cls, section: str | None) -> argparse.ArgumentParser:
+#: Where a zenoh error says which line of its Rust sources raised it (" at /root/.cargo/...rs:61.").
+_RUST_AT = re.compile(r"\s+at\s+\S+\.rs:\d+(?::\d+)?\.?")
+
+
+def plain_error(exc: BaseException) -> str:
+    """An exception as one line a user can act on: zenoh's source locations and nesting brackets removed."""
+    text = _RUST_AT.sub("", str(exc)).replace("[", "").replace("]", "")
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def settings_parser(prog: str, description: str, settings_cls, section: str | None,
+                    example: str | None = None) -> argparse.ArgumentParser:
+    """The parser of a settings-driven command; ``example`` = a ``--set`` it accepts (default: its
+    first option)."""
     where = f"[{section}] table of" if section else "top level of"
+    options = describe(settings_cls)
     epilog = (
         "Configuration: a TOML file (--config, or $T2H_CONFIG; keys at the top level and in the\n"
         f"{where} the file), environment variables T2H_<KEY> with __ between levels\n"
         "(T2H_ZENOH__MODE=client), and --set key=value (highest precedence).\n\n"
-        "Options (key = default  (type)  meaning [unit] (paper value)):\n" + "\n".join(describe(settings_cls))
+        "Options: key = default, the paper's value where it gives one, (type) and meaning [unit]:\n"
+        + "\n".join(options)
     )
+    if example is None:
+        example = _example(settings_cls, section)
     p = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default=os.environ.get("T2H_CONFIG"), help="TOML configuration file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one option (repeatable), e.g. --set haptics.alpha=500")
+                   help=f"override one option (repeatable), e.g. --set {example}")
     p.add_argument("--print-config", action="store_true", help="print the effective configuration and exit")
     return p
+
+
+def _example(settings_cls, section: str | None) -> str:
+    """A ``key=value`` this command accepts: its own table's first option at its default."""
+    import json
+
+    model = settings_cls
+    prefix = ""
+    if section and section in settings_cls.model_fields:
+        model, prefix = settings_cls.model_fields[section].annotation, section + "."
+    for name, info in getattr(model, "model_fields", {}).items():
+        default = info.get_default(call_default_factory=True)
+        if isinstance(default, bool):
+            return f"{prefix}{name}={'true' if default else 'false'}"
+        if isinstance(default, (int, float)):
+            return f"{prefix}{name}={default}"
+        if isinstance(default, str):
+            return f"{prefix}{name}={json.dumps(default)}"
+    return "log_level=debug"
 
 
 def parse_settings(parser: argparse.ArgumentParser, settings_cls, argv: list[str] | None):
@@ -46,8 +83,17 @@ def parse_settings(parser: argparse.ArgumentParser, settings_cls, argv: list[str
 
 
 def run_service(prog: str, description: str, settings_cls, service_factory: Callable, section: str | None,
-                argv: list[str] | None) -> int:
+                argv: list[str] | None, actions: dict[str, tuple[str, Callable[[list[str]], int]]] | None = None) -> int:
+    """Parse the settings, build the service (static checks happen here, before any connection) and
+    run it. ``actions``: ``{"--flag": (help, function)}``, flags that run ``function(argv)`` instead of
+    the service (e.g. ``t2h sensor --list``)."""
     parser = settings_parser(prog, description, settings_cls, section)
+    for flag, (text, _) in (actions or {}).items():
+        parser.add_argument(flag, action="store_true", help=text)
+    given = list(argv if argv is not None else sys.argv[1:])
+    for flag, (_, fn) in (actions or {}).items():
+        if flag in given and "-h" not in given and "--help" not in given:
+            return fn(given)
     args, settings = parse_settings(parser, settings_cls, argv)
     if args.print_config:
         print(settings.model_dump_json(indent=2))
@@ -55,8 +101,8 @@ def run_service(prog: str, description: str, settings_cls, service_factory: Call
     setup_logging(settings.log_level)
     try:
         service = service_factory(settings)
-    except (ValueError, OSError) as exc:  # e.g. a camera that cannot be opened: say so plainly
-        logging.getLogger("t2h").error("%s: %s", prog, exc)
+    except (ValueError, OSError) as exc:  # bad static configuration (a missing folder...): one line, exit 2
+        print(f"{prog}: {plain_error(exc)}", file=sys.stderr)
         return 2
     return service.run_forever()
 
@@ -70,7 +116,10 @@ def tool_session(prog: str, settings, timeout_s: float):
     try:
         return open_tool_session(settings.zenoh, timeout_s)
     except Exception as exc:  # zenoh raises its ZError (not a stable exported type) when no router answers
-        print(f"{prog}: cannot reach a router at {', '.join(settings.zenoh.connect)}: {exc}", file=sys.stderr)
+        text = plain_error(exc)
+        why = (f"no answer within {timeout_s:g} s (is `t2h router` or `t2h up` running there?)"
+               if "timeout" in text.lower() else text)
+        print(f"{prog}: cannot reach a router at {', '.join(settings.zenoh.connect)}: {why}", file=sys.stderr)
         raise SystemExit(1) from None
 
 
@@ -110,7 +159,7 @@ def ask(prog: str, settings, key: str, request, reply_model, timeout_s: float, w
                     except DecodeError as exc:
                         box["error"] = f"undecodable reply: {exc}"
                     break
-                box["error"] = "error reply: " + r.err.payload.to_string()[:300]
+                box["error"] = "error reply: " + " ".join(r.err.payload.to_string()[:300].split())
             done.set()
 
         threading.Thread(target=collect, name="ask", daemon=True).start()
@@ -120,5 +169,5 @@ def ask(prog: str, settings, key: str, request, reply_model, timeout_s: float, w
     if "reply" in box:
         return box["reply"]
     why = box.get("error") or f"no {who} answered within {timeout_s:g} s (is it running?)"
-    print(f"{prog}: {why} (robot {settings.robot!r}, router {', '.join(settings.zenoh.connect)})", file=sys.stderr)
+    print(f"{prog}: {why} (robot {settings.robot}, router {', '.join(settings.zenoh.connect)})", file=sys.stderr)
     return None

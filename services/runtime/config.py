@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tomllib
 import types
 import typing
@@ -170,7 +171,7 @@ def load_settings(
         lines = []
         for err in exc.errors():
             loc = ".".join(str(p) for p in err["loc"])
-            lines.append(f"  {loc}: {err['msg']} (got {err.get('input')!r})")
+            lines.append(f"  {loc}: {err['msg']} (got {json.dumps(err.get('input'), default=str)})")
         raise ConfigError("invalid configuration:\n" + "\n".join(lines)) from None
 
 
@@ -193,35 +194,67 @@ def _union_models(annotation: Any) -> list[type[BaseModel]]:
     return list(members) if all(isinstance(m, type) and issubclass(m, BaseModel) for m in members) else []
 
 
+#: "(paper: X)" at the end of a description: the paper's value, shown in a column of its own.
+_PAPER = re.compile(r"\s*\(paper:\s*([^()]*)\)\s*$")
+
+
+def paper_value(description: str | None) -> tuple[str, str | None]:
+    """(description without its "(paper: X)", X) — X None where the paper gives no value."""
+    text = description or ""
+    m = _PAPER.search(text)
+    if m is None:
+        return text, None
+    return text[:m.start()], m.group(1).strip()
+
+
 def describe(model: type[BaseModel], prefix: str = "") -> list[str]:
-    """One line per leaf option: ``key = default  (type) description`` for ``--help``."""
-    lines = []
+    """One line per leaf option for ``--help``: ``key = default``, ``paper: X`` where the paper gives a
+    value (a column of its own, taken from the description's "(paper: X)"), ``(type)  description``."""
+    rows = _describe(model, prefix)
+    width = min(46, max((len(r[0]) for r in rows if r[1] is not None), default=0))
+    pw = min(18, max((len(f"paper: {r[1][1]}") for r in rows if r[1] is not None and r[1][1]), default=0))
+    out = []
+    for head, rest in rows:
+        if rest is None:
+            out.append(head)
+            continue
+        text, paper = rest
+        cell = f"paper: {paper}" if paper else ""
+        out.append(f"{head.ljust(width)}  {cell.ljust(pw)}  {text}".rstrip() if pw else f"{head.ljust(width)}  {text}")
+    return out
+
+
+def _describe(model: type[BaseModel], prefix: str = "") -> list[tuple[str, tuple[str, str | None] | None]]:
+    """(``  key = default``, (``(type)  meaning``, paper value)) per leaf option; (line, None) for a
+    table's own line."""
+    lines: list = []
     for name, info in model.model_fields.items():
         ann = info.annotation
         key = f"{prefix}{name}"
         if isinstance(ann, type) and issubclass(ann, BaseModel):
-            lines.extend(describe(ann, prefix=key + "."))
+            lines.extend(_describe(ann, prefix=key + "."))
             continue
         members = _union_models(ann)
         if members:
             # one table whose fields depend on its discriminator (e.g. sensor.default.driver):
             # each model's fields, after the discriminator line that selects them
-            lines.append(f"  {key}  (table; its {info.discriminator or 'kind'} picks the fields)  {info.description or ''}")
+            lines.append((f"  {key}  (table; its {info.discriminator or 'kind'} picks the fields)  {info.description or ''}", None))
             for m in members:
-                lines.extend(describe(m, prefix=key + "."))
+                lines.extend(_describe(m, prefix=key + "."))
             continue
         args = typing.get_args(ann)
         if typing.get_origin(ann) is dict and len(args) == 2 and _union_models(args[1]):
-            lines.append(f"  {key}.<id>  (table per id)  {info.description or ''}")
+            lines.append((f"  {key}.<id>  (table per id)  {info.description or ''}", None))
             continue
         if typing.get_origin(ann) is dict and len(args) == 2 and isinstance(args[1], type) \
                 and issubclass(args[1], BaseModel):
             # a table keyed by id: list the fields one entry may set
-            lines.append(f"  {key}.<id>  (table per id)  {info.description or ''}")
-            lines.extend(describe(args[1], prefix=key + ".<id>."))
+            lines.append((f"  {key}.<id>  (table per id)  {info.description or ''}", None))
+            lines.extend(_describe(args[1], prefix=key + ".<id>."))
             continue
         default = info.get_default(call_default_factory=True)
-        lines.append(f"  {key} = {json.dumps(default, default=str)}  ({_type_name(ann)})  {info.description or ''}")
+        text, paper = paper_value(info.description)
+        lines.append((f"  {key} = {json.dumps(default, default=str)}", (f"({_type_name(ann)})  {text}".rstrip(), paper)))
     return lines
 
 

@@ -21,7 +21,7 @@ from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.service import Service
 
 from .config import SensorSettings
-from .drivers import ContactSource, DriverContext, make_driver
+from .drivers import ContactSource, DriverContext, check_static, make_driver
 from .drivers.base import DriverError, RawFrame
 from .logic import Backoff, FrozenFrames, crop_left
 
@@ -146,6 +146,12 @@ class SensorService(Service):
     def __init__(self, settings: SensorSettings, session=None):
         super().__init__(settings, session)
         self.channels: list[SensorChannel] = []
+        # Static checks before connecting: a bad table is an error now (exit 2), a device not there yet
+        # is said now (the capture thread keeps retrying it).
+        for sid in settings.sensor.ids:
+            warning = check_static(sid, settings.sensor.for_sensor(sid))
+            if warning:
+                self.log.warning("%s", warning)
 
     def setup(self) -> None:
         for sid in self.settings.sensor.ids:
@@ -180,8 +186,17 @@ class SensorService(Service):
         return c, {}
 
 
+def list_digits(argv: list[str]) -> int:
+    """``t2h sensor --list [--all]``: the DIGITs connected to this machine."""
+    from .drivers.digit import list_main
+
+    return list_main([a for a in argv if a != "--list"])
+
+
 def main(argv: list[str] | None = None) -> int:
     return run_service("t2h sensor", "Tactile sensor service (DIGIT / UVC / replay / sim). Every sensor's driver "
                        "is one table: [sensor.default] (its driver field picks the fields) for all sensors, "
                        "[sensor.per_sensor.<id>] laid over it for one (docs/hardware.md).", SensorSettings,
-                       SensorService, "sensor", argv)
+                       SensorService, "sensor", argv,
+                       actions={"--list": ("list the DIGITs connected to this machine (serial, device, resolution "
+                                           "modes) and exit; with --all every video device", list_digits)})

@@ -7,7 +7,9 @@
   did not give the processes their time (the fast clock ran on while they stood still).
 
 All times are message stamps (simulated ns). The :class:`Recorder` listens through runtime
-Collectors whose callbacks only update running aggregates under a lock (no Zenoh calls).
+Collectors whose callbacks only update running aggregates under a lock (no Zenoh calls). With
+``keep_trace`` it also keeps the run's time series (f, gripper opening, grip force, the object's
+slide in the fingers, tightenings) for the figures of the experiment and the demo.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import threading
 from dataclasses import dataclass, field
 
 from t2h.schemas import keys
-from t2h.schemas.messages import ControllerState, HapticFeedback, ObjectState, RobotState, SlipEvent
+from t2h.schemas.messages import ControllerState, GraspTighten, HapticFeedback, ObjectState, RobotState, SlipEvent
 from t2h.services.runtime.collect import Collector
 
 from .protocol import ROBOT, RunSpec
@@ -33,6 +35,7 @@ class RunResult:
     duration_s: float | None = None
     min_opening_m: float | None = None
     slips: int = 0
+    tightens: int = 0  # the autonomy's tightening requests (GraspTighten)
     drops: int = 0
     slip_onsets: int = 0
     damaged: bool = False
@@ -66,6 +69,7 @@ class Recorder:
             Collector(session, keys.sim_object(ROBOT), ObjectState, keep=1, on_message=self._on_object),
             Collector(session, keys.slip_event(ROBOT), SlipEvent, keep=1, on_message=self._on_slip),
             Collector(session, keys.haptic_feedback(ROBOT), HapticFeedback, keep=1, on_message=self._on_feedback),
+            Collector(session, keys.grasp_tighten(ROBOT), GraspTighten, keep=1, on_message=self._on_tighten),
         ]
 
     def reset(self, keep_trace: bool | None = None) -> None:
@@ -91,6 +95,10 @@ class Recorder:
             self.stalls = 0  # robot-state gaps longer than STALL_S (the machine starved a process)
             self.max_gap_s = 0.0
             self.trace: list[tuple[int, float]] = []
+            # with keep_trace: (stamp, gripper width [m]); (stamp, grip force [N], slide [m], held, dropped)
+            self.width_trace: list[tuple[int, float]] = []
+            self.object_trace: list[tuple[int, float, float, bool, bool]] = []
+            self.tightens: list[int] = []
 
     def start(self) -> None:
         with self.lock:
@@ -126,6 +134,8 @@ class Recorder:
                 if gap > STALL_S:
                     self.stalls += 1
             self.t_last = m.header.stamp_ns
+            if self.keep_trace and self.t_first_ctl is not None:
+                self.width_trace.append((m.header.stamp_ns, m.gripper_width_m))
             if self.held and self.t_start is not None and self.t_end is None:
                 self.min_open = m.gripper_width_m if self.min_open is None else min(self.min_open, m.gripper_width_m)
 
@@ -141,6 +151,8 @@ class Recorder:
             self.dropped, self.slipping = m.dropped, m.slipping
             self.damaged = self.damaged or m.damaged
             self.max_force = max(self.max_force, m.max_force_n)
+            if self.keep_trace and self.t_first_ctl is not None:
+                self.object_trace.append((m.header.stamp_ns, m.grip_force_n, m.slip_m, m.held, m.dropped))
             if m.in_bowl and not m.held and self.t_start is not None and self.t_end is None:
                 self.t_end = m.header.stamp_ns
 
@@ -149,6 +161,12 @@ class Recorder:
             return
         with self.lock:
             self.slip_events.append(m)
+
+    def _on_tighten(self, m: GraspTighten, _t: float) -> None:
+        if not self.active:
+            return
+        with self.lock:
+            self.tightens.append(m.header.stamp_ns)
 
     def _on_feedback(self, m: HapticFeedback, _t: float) -> None:
         if not self.active:
@@ -166,6 +184,7 @@ class Recorder:
                 res.duration_s = (self.t_end - self.t_start) / 1e9
             res.min_opening_m = self.min_open
             res.slips = len(self.slip_events)
+            res.tightens = len(self.tightens)
             res.drops = len(self.drops)
             res.slip_onsets = len(self.slip_onsets)
             res.damaged = self.damaged
@@ -173,13 +192,27 @@ class Recorder:
             res.stalls, res.max_gap_s = self.stalls, round(self.max_gap_s, 3)
 
     def feedback_trace(self, label: str) -> dict:
-        """f over the run and its events, in s since the operator's first controller state."""
+        """f over the run and its events, in s since the operator's first controller state; also the
+        gripper opening [m] (``width_t_s``, ``width_m``) and the object in the fingers (``object_t_s``,
+        ``grip_force_n``, ``slide_m``, ``held``, ``dropped``) and the tightenings (``tightens_s``)."""
         with self.lock:
             t0 = self.t_first_ctl or (self.trace[0][0] if self.trace else 0)
+
+            def s(t: int) -> float:
+                return round((t - t0) / 1e9, 4)
+
             return {
                 "label": label,
-                "t_s": [round((t - t0) / 1e9, 4) for t, _ in self.trace],
+                "t_s": [s(t) for t, _ in self.trace],
                 "f": [round(v, 4) for _, v in self.trace],
+                "width_t_s": [s(t) for t, _ in self.width_trace],
+                "width_m": [round(w, 6) for _, w in self.width_trace],
+                "object_t_s": [s(o[0]) for o in self.object_trace],
+                "grip_force_n": [round(o[1], 4) for o in self.object_trace],
+                "slide_m": [round(o[2], 6) for o in self.object_trace],
+                "held": [o[3] for o in self.object_trace],
+                "dropped": [o[4] for o in self.object_trace],
+                "tightens_s": [s(t) for t in self.tightens],
                 "slip_events_s": [round((e.header.stamp_ns - t0) / 1e9, 3) for e in self.slip_events],
                 "drops_s": [round((t - t0) / 1e9, 3) for t in self.drops],
                 "slip_onsets_s": [round((t - t0) / 1e9, 3) for t in self.slip_onsets],

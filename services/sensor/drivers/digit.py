@@ -11,7 +11,7 @@ names the sensor. The driver finds its ``/dev/videoN`` from that serial, the way
   ``S:`` symlinks (``v4l/by-id/...``).
 
 Either source is enough (udev first); both roots are constructor arguments so tests run on a
-fake tree. ``python -m t2h.services.sensor.drivers.digit`` lists what is found.
+fake tree. ``t2h sensor --list`` lists what is found.
 
 Modes (the DIGIT's firmware): QVGA 320x240 at 60 or 30 fps (default 60, as digit-interface),
 VGA 640x480 at 30 or 15 fps (VGA glitches on some hosts). Another rate is refused up front, and
@@ -232,10 +232,16 @@ class DigitDriver(CaptureDriver):
         self._warn_fps(self.fps)
 
 
+def modes_text() -> str:
+    """The DIGIT's resolution modes (its firmware's), as ``t2h sensor --list`` prints them."""
+    return ", ".join(f"{name} {w}x{h} at {'/'.join(str(r) for r in rates)} fps" for name, ((w, h), rates) in MODES.items())
+
+
 def list_main(argv: list[str] | None = None) -> int:
-    """Print the DIGITs (and, with ``--all``, every video node) found on this machine."""
-    p = argparse.ArgumentParser(prog="python -m t2h.services.sensor.drivers.digit",
-                                description="List connected DIGIT tactile sensors (serial, device).")
+    """Print the DIGITs (serial, device, resolution modes; with ``--all``, every video node) found here."""
+    p = argparse.ArgumentParser(prog="t2h sensor --list",
+                                description="List the DIGIT tactile sensors connected to this machine: serial, "
+                                            "device, resolution modes (from sysfs and udev).")
     p.add_argument("--all", action="store_true", help="list every video node, not only DIGIT capture nodes")
     p.add_argument("--sysfs", default="/sys", help=argparse.SUPPRESS)
     p.add_argument("--udev", default="/run/udev", help=argparse.SUPPRESS)
@@ -243,14 +249,18 @@ def list_main(argv: list[str] | None = None) -> int:
     nodes = list_video_nodes(args.sysfs, args.udev)
     shown = nodes if args.all else [n for n in nodes if n.capture and n.is_digit]
     if not shown:
-        print("no DIGIT found" if not args.all else "no video devices found", file=sys.stderr)
+        what = "no DIGIT found" if not args.all else "no video devices found"
+        print(f"{what} (no video capture device with USB id {DIGIT_VENDOR_ID}:{DIGIT_PRODUCT_ID}; plugged in? "
+              f"`lsusb -d {DIGIT_VENDOR_ID}:` lists DIGITs)", file=sys.stderr)
         return 1
     for n in shown:
-        kind = "capture" if n.capture else "other"
-        digit = " DIGIT" if n.is_digit else ""
         by_id = next((link for link in n.links if "/by-id/" in link), "")
-        print(f"{n.device:14} {kind:8} serial={n.serial or '-':10} usb={n.vendor_id or '-'}:{n.product_id or '-'}"
-              f"{digit} {n.name}{'  ' + by_id if by_id else ''}")
+        usb = f"usb={n.vendor_id or '-'}:{n.product_id or '-'}"
+        if n.capture and n.is_digit:
+            print(f"DIGIT serial={n.serial or '-':10} {n.device:12} modes: {modes_text()}  {usb}"
+                  f"{'  ' + by_id if by_id else ''}")
+        else:
+            print(f"{'capture' if n.capture else 'other':5} {n.device:12} {usb} {n.name}{'  ' + by_id if by_id else ''}")
     return 0
 
 
