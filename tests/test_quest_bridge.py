@@ -183,10 +183,11 @@ def test_controller_state_per_hand_with_the_axis_map_at_the_apps_rate(bridges, s
     wait_until(lambda: c.ticks >= 72, WAIT, what="one second of app samples")
     c.stop_stream()
     ticks, t1 = c.ticks, time.monotonic()
-    # one state per twist and per inputs message of each hand (poses are merged, not published):
-    # the bridge publishes exactly at the app's rate ...
-    wait_until(lambda: health and health[-1].counters.get("states_out") == 4 * ticks, WAIT,
-               what=f"states_out == {4 * ticks} in the bridge's health")
+    # one state per twist and per inputs message of each hand (poses are merged, not published), but
+    # none before a hand's first inputs (its buttons unknown: the first twist of each hand): the bridge
+    # publishes exactly at the app's rate ...
+    wait_until(lambda: health and health[-1].counters.get("states_out") == 4 * ticks - 2, WAIT,
+               what=f"states_out == {4 * ticks - 2} in the bridge's health")
     hsub.undeclare()
     # ... and they arrive. CONTROL samples may be dropped by Zenoh under congestion (deliberately: a
     # late command is worse than none) and the first ones may race the routing, so allow for loss here.

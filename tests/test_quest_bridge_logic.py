@@ -241,3 +241,16 @@ def test_updates_and_payloads():
     assert ros1.HapticFeedback.deserialize(haptic_payload(paper)) == ros1.HapticFeedback(0.75, 0.5, "left")
     q2r = HapticSend(1, RIGHT, 0.5, 0.75, "right")
     assert ros1.OVR2ROSHapticFeedback.deserialize(haptic_payload(q2r)) == ros1.OVR2ROSHapticFeedback(0.75, 0.5)
+
+
+def test_nothing_is_published_for_a_hand_until_its_buttons_have_arrived():
+    # An app that (re)connects sends velocities and buttons as separate messages. Published before the
+    # buttons, its state would show a held deadman as released: the commander's arming release.
+    core = make_core(QuestBridgeConfig(require_haptics_alive=False))
+    core.add_client(1, "app")
+    assert core.update(1, QUEST2ROS, [HandUpdate("right", linear=(0.03, 0.0, 0.0))]) == []
+    out = core.update(1, QUEST2ROS, [HandUpdate("right", button_a=True, button_b=False, index_trigger=0.0,
+                                                grip_trigger=0.0, thumbstick=(0.0, 0.0))])
+    assert out and out[0]["button_a"] is True and out[0]["linear_mps"] != (0.0, 0.0, 0.0)
+    assert core.update(1, QUEST2ROS, [HandUpdate("right", linear=(0.0, 0.0, 0.0))])[0]["button_a"] is True
+    assert core.update(1, QUEST2ROS, [HandUpdate("left", linear=(0.03, 0.0, 0.0))]) == []  # that hand: not yet

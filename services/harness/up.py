@@ -361,8 +361,8 @@ def main(argv: list[str] | None = None) -> int:
             dead = group.dead()
             if dead:
                 c = dead[0]
-                line.say(f"t2h up: {c.name} exited with code {c.returncode}; stopping. Its log ends with:\n{c.tail()}",
-                         stream=sys.stderr)
+                line.say(f"t2h up: {c.name} exited with code {c.returncode} and is not restarted; stopping. "
+                         f"Its log ends with:\n{c.tail()}", stream=sys.stderr)
                 code = 1
                 break
             now = time.monotonic() - t0
@@ -383,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
                         break
                     continue
                 ready = True
-                addrs = ", ".join(f"{a}:{args.quest_port}" for a in local_addresses())
+                hosts = local_addresses() if args.quest_host in ("0.0.0.0", "") else [args.quest_host]
+                addrs = ", ".join(f"{a}:{args.quest_port}" for a in hosts)
                 line.say(f"T2H is up: {len(wanted)} services alive after {now:.1f} s "
                          f"({'simulated' if args.sim else 'configured'} hardware, logs in {args.logs}).\n"
                          f"  Quest2ROS app: set the ROS IP / port to one of {addrs}  (same Wi-Fi as this machine)\n"

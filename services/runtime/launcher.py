@@ -14,8 +14,8 @@ Supervision (``t2h up``; like compose's restart policy): a child started with a
 :class:`RestartPolicy` that exits is started again after a back-off (1 s, 2 s, 4 s ... at most
 30 s; a child that ran for ``stable_s`` starts again from the first delay), by
 :meth:`ProcessGroup.supervise`, called from the owner's loop. Exit code 2 (bad configuration, by
-the services' convention) is not restarted: the same arguments would fail the same way. The
-restart decisions are :class:`RestartState` (pure, on explicit monotonic ns).
+the services' convention) is not restarted: the same arguments would fail the same way; nor is
+exit code 0 (it finished by itself). The restart decisions are :class:`RestartState` (pure, on explicit monotonic ns).
 """
 from __future__ import annotations
 
@@ -58,8 +58,9 @@ class RestartPolicy:
     factor: float = 2.0  # each further restart waits this much longer ...
     max_s: float = 30.0  # ... up to this
     stable_s: float = 30.0  # a child that ran this long starts again from ``first_s``
-    #: Exit codes that are not restarted: 2 = bad configuration (the same arguments fail again).
-    no_restart_codes: tuple[int, ...] = (2,)
+    #: Exit codes that are not restarted: 0 = it finished by itself (a replay played once), 2 = bad
+    #: configuration (the same arguments would fail again).
+    no_restart_codes: tuple[int, ...] = (0, 2)
 
 
 @dataclass
@@ -175,7 +176,8 @@ class ProcessGroup:
                 c.seen_exit = True
                 delay = st.exited(code, now_ns)
                 if delay is None:
-                    events.append(f"{c.name} exited with code {code} (bad configuration): not restarted")
+                    why = "finished by itself" if code == 0 else "bad configuration"
+                    events.append(f"{c.name} exited with code {code} ({why}): not restarted")
                 else:
                     events.append(f"{c.name} exited with code {code}; restarting in {delay:g} s")
             if st.due(now_ns):

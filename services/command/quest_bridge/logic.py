@@ -8,7 +8,11 @@ time in integer nanoseconds, so the bounds below hold exactly on a test's fake c
    frame. The core merges the latest values per client and hand, converts velocities (and the pose)
    to the robot frame with the client's :class:`AxisMap`, and returns the fields of a
    ``ControllerState`` to publish, but only for the client(s) that own the controls
-   (``ownership``: ``newest`` connected controller, ``first`` connected, or ``all``).
+   (``ownership``: ``newest`` connected controller, ``first`` connected, or ``all``), and only once
+   that hand's buttons and triggers have arrived: an app (re)connecting sends its velocities and its buttons as
+   separate messages, and a state published before the buttons would show a held deadman as
+   released, which the commander takes as the release that arms the next press: a deadman held
+   through a bridge restart would then drive the arm without being pressed again.
 
 2. Haptics in. The core keeps the latest feedback value and decides what each haptic sink (one
    topic of one client: a per-hand sink, or a sink that carries the hand in the message) must
@@ -153,6 +157,7 @@ class _HandState:
     index_trigger: float = 0.0
     grip_trigger: float = 0.0
     thumbstick: tuple[float, float] = (0.0, 0.0)
+    inputs_seen: bool = False  # the app has sent this hand's buttons and triggers (before: unknown)
 
     def merge(self, u: HandUpdate, amap: AxisMap) -> None:
         if u.linear is not None:
@@ -175,6 +180,8 @@ class _HandState:
             self.grip_trigger = _clip(u.grip_trigger, 0.0, 1.0)
         if u.thumbstick is not None:
             self.thumbstick = (_clip(u.thumbstick[0], -1.0, 1.0), _clip(u.thumbstick[1], -1.0, 1.0))
+        if any(v is not None for v in (u.button_a, u.button_b, u.index_trigger, u.grip_trigger, u.thumbstick)):
+            self.inputs_seen = True
 
     def fields(self, hand: Hand, app: str) -> dict:
         """Keyword arguments of a ``ControllerState`` (all but the header)."""
@@ -328,7 +335,7 @@ class BridgeCore:
         for u in updates:
             st = c.hands.setdefault(u.hand, _HandState())
             st.merge(u, amap)
-            if u.publish and client in self._owners:
+            if u.publish and client in self._owners and st.inputs_seen:
                 out.append(dict(st.fields(u.hand, c.app or app), session=_session_id(c.id)))
         return out
 
