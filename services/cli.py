@@ -48,7 +48,10 @@ def usage() -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
-        print(usage())
+        try:
+            print(usage())
+        except BrokenPipeError:
+            pass
         return 0
     if argv[0] in ("-V", "--version", "version"):
         from t2h import __version__
@@ -60,7 +63,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"t2h: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except BrokenPipeError:  # the output went to a pager or `head` that has quit: not an error
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

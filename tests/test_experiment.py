@@ -61,6 +61,38 @@ def test_aggregation_gives_mean_and_sample_std_and_the_papers_numbers():
     text = format_table(rows)
     assert "SIMULATION" in text and "NOT the paper's measurements" in text
     assert "21.0 ± 1.4 (2/3)" in text and "27.7 ± 4.3" in text
+    assert max(len(line) for line in text.splitlines()) <= 100, text
+    assert "N.A." not in text
+
+
+def test_table_fits_100_columns_and_a_single_run_has_no_spread():
+    specs = build_protocol(["grape", "plum"])
+    results = [RunResult(s, success=True, duration_s=30.0 + s.index, min_opening_m=0.016, slips=1 if s.pa else 0,
+                         operator={"result": "placed"}) for s in specs if s.repeat == 0]
+    text = format_table(aggregate(results))
+    lines = text.splitlines()
+    assert max(len(line) for line in lines) <= 100, text
+    grape = next(line for line in lines if line.startswith("Grape (sim)"))
+    assert "±" not in grape and "30.0" in grape  # one run per cell: its value, no "± 0.00"
+    assert "Experienced user" in text and "Non-experienced users" in text
+    assert "N.A." not in text
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--runs", "0"], "argument --runs: must be >= 1"),
+    (["--runs", "two"], "argument --runs: expected an integer"),
+    (["--speed", "0"], "argument --speed: must be > 0"),
+    (["--fps", "-5"], "argument --fps: must be > 0"),
+    (["--variation", "3"], "argument --variation: must be >= 0 and <= 0.5"),
+    (["--max-run-s", "0"], "argument --max-run-s: must be > 0"),
+    (["--objects", "grape,pear"], "--objects: unknown pear"),
+    (["--objects", ","], "--objects: name at least one"),
+])
+def test_bad_arguments_are_errors(args, says):
+    r = subprocess.run([sys.executable, "-m", "t2h", "experiment", *args], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and r.stdout == ""
 
 
 class FakeSession:
@@ -144,8 +176,8 @@ def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
     assert "[  4/4]" in r.stderr  # progress, one line per finished run
 
     lines = (out / "table.csv").read_text().splitlines()
-    assert lines[0].startswith("# ") and "SIMULATION" in lines[0]
-    rows = list(csv.DictReader(lines[1:]))
+    assert lines[0].startswith("object,group,pa,")  # a plain CSV: the header first (the note is in the JSON)
+    rows = list(csv.DictReader(lines))
     assert {(x["object"], x["group"], x["pa"]) for x in rows} == {
         ("grape", "experienced", "False"), ("grape", "experienced", "True"),
         ("plum", "experienced", "False"), ("plum", "experienced", "True")}
@@ -154,6 +186,8 @@ def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
 
     table = json.loads((out / "table.json").read_text())
     assert "NOT the paper's measurements" in table["note"]
+    assert "NOT the paper's measurements" in (out / "table.txt").read_text()
+    assert max(len(line) for line in r.stdout.splitlines()) <= 100 or "table: " in r.stdout
     assert table["meta"]["runs"] == 4
 
     runs = json.loads((out / "runs.json").read_text())["runs"]

@@ -79,6 +79,9 @@ def parse_settings(parser: argparse.ArgumentParser, settings_cls, argv: list[str
         settings = load_settings(settings_cls, args.config, args.overrides)
     except ConfigError as exc:
         parser.exit(2, f"{parser.prog}: {exc}\n")
+    if getattr(args, "print_config", False):  # every settings-driven command, services and tools alike
+        print(settings.model_dump_json(indent=2))
+        parser.exit(0)
     return args, settings
 
 

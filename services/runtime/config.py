@@ -176,12 +176,23 @@ def load_settings(
 
 
 def _type_name(annotation: Any) -> str:
+    """A type as a user reads it in ``--help``: ``float``, ``list[str]``, ``tuple[float, float, float]``,
+    ``str | None``, ``'a'|'b'`` (constraints left out: the description says them)."""
     origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return _type_name(args[0])
     if origin is Literal:
-        return "|".join(repr(a) if isinstance(a, str) else str(a) for a in typing.get_args(annotation))
+        return "|".join(repr(a) if isinstance(a, str) else str(a) for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return " | ".join("None" if a is type(None) else _type_name(a) for a in args)
     if origin is not None:
-        return str(annotation).replace("typing.", "")
-    return getattr(annotation, "__name__", str(annotation))
+        name = getattr(origin, "__name__", str(origin).replace("typing.", ""))
+        inner = ", ".join("..." if a is Ellipsis else _type_name(a) for a in args)
+        return f"{name}[{inner}]" if args else name
+    if annotation is type(None):
+        return "None"
+    return getattr(annotation, "__name__", str(annotation).replace("typing.", ""))
 
 
 def _union_models(annotation: Any) -> list[type[BaseModel]]:

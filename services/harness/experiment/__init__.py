@@ -17,12 +17,13 @@ to every process); all measurements are in simulated time from the messages' sta
 Measured per run, from the Zenoh streams (not from the operator's own account):
 - duration: first deadman press -> the object rests in the bowl, released [s];
 - minimum gripper opening while the object is in the fingers [cm] (the paper's compression proxy);
-- #slip: the autonomy's slip events (PA on only; N.A. with PA off, as in the paper);
+- #slip: the autonomy's slip events (PA on only, as in the paper);
 - also: drops, regrasps, damage (grip force above the object's fragility), success.
 
-Outputs (``--out``, default ``out/experiment``): ``table.csv``, ``table.json`` (Table I layout with
-the paper's numbers beside ours), ``runs.json`` (every run), ``feedback_grape.png`` (f over time for
-the grape, experienced operator, without and with PA, slip events marked), process logs.
+Outputs (``--out``, default ``out/experiment``): ``table.csv`` (plain CSV, the paper's numbers in
+columns beside ours), ``table.json`` (the same rows with the simulation note and the run's meta),
+``table.txt`` (the printed table), ``runs.json`` (every run), ``feedback_grape.png`` (f over time
+for the grape, experienced operator, without and with PA, slip events marked), process logs.
 
 THE NUMBERS ARE FROM A SIMULATION, NOT THE PAPER'S MEASUREMENTS: the paper's are listed next to
 them for comparison only.

@@ -14,7 +14,22 @@ from .protocol import SIM_NOTE, build_protocol
 from .report import aggregate, format_table, write_outputs
 from .runner import RunnerConfig, check_speed, run_protocol
 
-DESCRIPTION = "``t2h experiment``: the paper's Section V experiment, in simulation, every service its own process."
+DESCRIPTION = "The paper's Section V experiment, in simulation, every service its own process."
+
+
+def bounded(kind: type, lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+    """An argparse type: ``kind`` within [lo, hi] ((lo, hi] with ``lo_open``); a plain error otherwise."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text}") from None
+        if v != v or (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
+            low = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
+            high = "" if hi is None else f"<= {hi:g}"
+            raise argparse.ArgumentTypeError(f"must be {' and '.join(x for x in (low, high) if x)}, got {text}")
+        return v
+    return parse
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,26 +37,30 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="t2h experiment", description=DESCRIPTION,
                                 epilog="`t2h sim-operator --help`: the simulated operator process on its own.\n\n"
                                 + SIM_NOTE, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--objects", default=",".join(objects.NAMES), help="comma-separated objects (default: all nine)")
-    p.add_argument("--runs", type=int, default=None, help="runs per (operator, PA) cell instead of the paper's 3/2")
+    p.add_argument("--objects", default=",".join(objects.NAMES),
+                   help="comma-separated objects (default: all nine; paper: the nine)")
+    p.add_argument("--runs", type=bounded(int, 1, 100), default=None,
+                   help="runs per (operator, PA) cell (paper: 3 experienced, 2 non-experienced)")
     p.add_argument("--quick", action="store_true", help="the experienced operator only, one run per object with and without PA")
-    p.add_argument("--speed", type=float, default=5.0, help="clock speed factor (simulated s per wall s)")
-    p.add_argument("--fps", type=float, default=60.0, help="simulated DIGIT frame rate [Hz]")
+    p.add_argument("--speed", type=bounded(float, 0, 100, lo_open=True), default=5.0,
+                   help="clock speed factor (simulated s per wall s; paper: 1, real time)")
+    p.add_argument("--fps", type=bounded(float, 0, 240, lo_open=True), default=60.0,
+                   help="simulated DIGIT frame rate [Hz] (paper: 60)")
     p.add_argument("--seed", type=int, default=0, help="base seed of the protocol")
-    p.add_argument("--variation", type=float, default=0.05, help="object-to-object spread of width, stiffness, mass, friction")
-    p.add_argument("--max-run-s", type=float, default=180.0, help="simulated seconds before an operator gives up")
+    p.add_argument("--variation", type=bounded(float, 0, 0.5), default=0.05,
+                   help="object-to-object spread of width, stiffness, mass, friction [-]")
+    p.add_argument("--max-run-s", type=bounded(float, 0, 3600, lo_open=True), default=180.0,
+                   help="simulated seconds before an operator gives up [s]")
     p.add_argument("--out", default="out/experiment", help="folder for the table, runs, figure and logs")
     p.add_argument("--check-speed", action="store_true",
                    help="run the selected runs at speed 1 and at --speed and report the differences (use a small subset)")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.objects.split(",") if n.strip()]
-    try:
-        for n in names:
-            objects.get(n)
-    except ValueError as exc:
-        p.error(str(exc))
-    if not 0 < args.speed <= 100:
-        p.error("--speed must be in (0, 100]")
+    if not names:
+        p.error(f"--objects: name at least one of {', '.join(objects.NAMES)}")
+    unknown = [n for n in names if n not in objects.NAMES]
+    if unknown:
+        p.error(f"--objects: unknown {', '.join(unknown)}; one of {', '.join(objects.NAMES)}")
     specs = build_protocol(names, runs=args.runs, quick=args.quick, seed=args.seed)
     out = Path(args.out)
     cfg = RunnerConfig(speed=args.speed, fps=args.fps, out=out, max_run_s=args.max_run_s, seed=args.seed,
@@ -74,5 +93,6 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(rows))
     print(f"\n{meta['successful']}/{meta['runs']} runs completed in {meta['wall_s'] / 60:.1f} min of wall time "
           f"(speed {cfg.speed:g}).")
-    print(f"table: {paths['csv']}, {paths['json']}; runs: {paths['runs']}; figure: {fig or '(no grape runs)'}")
+    print(f"table: {paths['csv']} (plain CSV), {paths['json']} (with the note), {paths['txt']}; runs: {paths['runs']}; "
+          f"figure: {fig or '(no grape runs)'}")
     return 0

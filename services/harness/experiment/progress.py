@@ -19,17 +19,18 @@ class Progress:
         self.done_wall = 0.0
 
     def eta(self) -> str:
+        """Time left, from the runs done so far ('' before the first one ends: nothing to go on)."""
         if not self.done_runs:
-            return "?"
+            return ""
         per = self.done_wall / self.done_runs
         left = per * (self.total - self.done_runs)
-        return f"{left / 60:4.1f} min"
+        return f"  eta {left / 60:4.1f} min"
 
     def show(self, spec: RunSpec, sim_s: float, f: float, width: float | None):
         el = time.monotonic() - self.t0
         w = f"{width * 1000:5.1f} mm" if width is not None else "  -   "
         line = (f"[{self.done_runs:3d}/{self.total}] {spec.label:<34} t_sim={sim_s:6.1f} s  f={f:4.2f} "
-                f"{'|' * int(f * 15):<15} grip={w}  elapsed {el / 60:4.1f} min  eta {self.eta()}")
+                f"{'|' * int(f * 15):<15} grip={w}  elapsed {el / 60:4.1f} min{self.eta()}")
         if self.tty:
             self.stream.write("\r" + line[:160].ljust(160))
             self.stream.flush()
@@ -44,7 +45,7 @@ class Progress:
         mo = f"{r.min_opening_m * 100:5.2f} cm" if r.min_opening_m is not None else "   -    "
         status = "ok" if r.success else f"FAILED ({r.error or r.operator.get('result', '?')})"
         line = (f"[{self.done_runs:3d}/{self.total}] {r.spec.label:<34} duration {d}  min opening {mo}  "
-                f"#slip {r.slips if r.spec.pa else 'N.A.':>4}  drops {r.drops}  {status}  ({r.wall_s:4.1f} s wall)")
+                f"#slip {r.slips if r.spec.pa else '-':>2}  drops {r.drops}  {status}  ({r.wall_s:4.1f} s wall)")
         if self.tty:
             self.stream.write("\r" + " " * 160 + "\r")
         print(line, file=self.stream, flush=True)

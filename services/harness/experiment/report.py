@@ -64,65 +64,76 @@ CSV_FIELDS = ["object", "group", "pa", "runs", "successful", "duration_s_mean", 
 
 
 def write_outputs(out: Path, rows: list[dict], results: list[RunResult], meta: dict) -> dict[str, Path]:
+    """``table.csv`` (plain CSV, one header line: any reader takes it as is), ``table.json`` (the same
+    rows with the note and the run's meta), ``table.txt`` (the printed table, note included),
+    ``runs.json`` (every run)."""
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"csv": out / "table.csv", "json": out / "table.json", "runs": out / "runs.json"}
+    paths = {"csv": out / "table.csv", "json": out / "table.json", "txt": out / "table.txt", "runs": out / "runs.json"}
     with open(paths["csv"], "w", newline="") as fh:
-        fh.write(f"# {SIM_NOTE}\n")
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r[k] is None else r[k]) for k in CSV_FIELDS})
-    paths["json"].write_text(json.dumps({"note": SIM_NOTE, "meta": meta, "table": rows}, indent=1) + "\n")
+    paths["json"].write_text(json.dumps({"note": SIM_NOTE, "meta": meta, "csv_columns": CSV_FIELDS, "table": rows},
+                                        indent=1) + "\n")
+    paths["txt"].write_text(format_table(rows) + "\n")
     paths["runs"].write_text(json.dumps({"note": SIM_NOTE, "meta": meta, "runs": [r.row() for r in results]},
                                         indent=1, default=str) + "\n")
     return paths
 
 
-def _pm(m, s, nd=1) -> str:
-    if m is None:
+def cell(mean: float | None, std: float | None, n: int, nd: int) -> str:
+    """``mean ± std`` over ``n`` values; the mean alone for one value (no spread to show); '-' for none."""
+    if mean is None or n == 0:
         return "-"
-    return f"{m:.{nd}f} ± {s:.{nd}f}"
+    if n == 1 or std is None:
+        return f"{mean:.{nd}f}"
+    return f"{mean:.{nd}f} ± {std:.{nd}f}"
+
+
+#: Width of one value column of the text table (its lines stay within 100 columns).
+COLW = 16
+GROUPS = (("experienced", "Experienced user"), ("non-experienced", "Non-experienced users"))
+COLUMNS = (("duration_s", False, 1), ("duration_s", True, 1), ("min_opening_cm", False, 2),
+           ("min_opening_cm", True, 2), ("slips", True, 1))
 
 
 def format_table(rows: list[dict]) -> str:
-    """Table I's layout: per object, experienced | non-experienced; duration, min opening, #slip; PA off/on.
-    Each object has a 'sim' line (ours) and a 'paper' line (Table I)."""
+    """Table I's content in 100 columns: one block per operator group (experienced, then
+    non-experienced), each object a 'sim' line (ours) and a 'paper' line (Table I); duration and
+    minimum opening with PA off and on, #slip with PA on (the paper records it only with PA).
+    The CSV and JSON have every column (drops, damage, regrips, the paper's spreads)."""
+    import textwrap
+
     by = {(r["object"], r["group"], r["pa"]): r for r in rows}
     objs = [o for o in objects.NAMES if any(k[0] == o for k in by)]
-    colw = 14
-    head1 = f"{'':16}|{'Experienced user':^{6 * colw}}||{'Non-experienced users':^{6 * colw}}|"
-    sub = "".join(f"{h:^{2 * colw}}" for h in ("Duration [s]", "Min. opening [cm]", "#slip"))
-    head2 = f"{'':16}|{sub}||{sub}|"
-    pa = "".join(f"{h:^{colw}}" for h in ("PA off", "PA on") * 3)
-    head3 = f"{'Object':16}|{pa}||{pa}|"
-    lines = [SIM_NOTE, "", head1, head2, head3, "-" * len(head3)]
-    for o in objs:
-        for src in ("sim", "paper"):
-            cells = []
-            for group in ("experienced", "non-experienced"):
-                for metric, nd in (("duration_s", 1), ("min_opening_cm", 2), ("slips", 1)):
-                    for p in (False, True):
-                        r = by.get((o, group, p))
-                        if metric == "slips" and not p:
-                            cells.append("N.A.")
-                            continue
-                        if src == "paper":
-                            v = PAPER_TABLE[o][group]["on" if p else "off"][metric]
-                            cells.append(_pm(v[0], v[1], nd) if v else "-")
-                            continue
-                        if r is None:
-                            cells.append("")
-                            continue
-                        m, s = r[f"{metric}_mean"], r[f"{metric}_std"]
-                        txt = _pm(m, s, nd)
-                        if src == "sim" and metric == "duration_s" and r["successful"] < r["runs"]:
-                            txt += f" ({r['successful']}/{r['runs']})"
-                        cells.append(txt)
-            left = "".join(f"{c:^{colw}}" for c in cells[:6])
-            right = "".join(f"{c:^{colw}}" for c in cells[6:])
-            name = f"{LABELS[o]} ({src})" if src == "sim" else "  (paper)"
-            lines.append(f"{name:16}|{left}||{right}|")
-        lines.append("-" * len(head3))
-    lines.append("mean ± sample std over the successful runs; (k/n) = k of n runs completed; #slip is only "
-                 "recorded with PA, as in the paper.")
+    # the note one clause a line (each within 100 columns, "NOT the paper's measurements" unbroken)
+    note = SIM_NOTE.replace("; ", ";\n").replace(". ", ".\n").splitlines()
+    lines = [w for part in note for w in textwrap.wrap(part, 100)] + [""]
+    head1 = f"{'':15}{'Duration [s]':^{2 * COLW}}{'Min. opening [cm]':^{2 * COLW}}{'#slip':^{COLW}}"
+    head2 = f"{'Object':15}" + "".join(f"{h:^{COLW}}" for h in ("PA off", "PA on", "PA off", "PA on", "PA on"))
+    for group, title in GROUPS:
+        if not any(k[1] == group for k in by):
+            continue
+        lines += [title, head1.rstrip(), head2.rstrip(), "-" * len(head2)]
+        for o in objs:
+            sim, paper = [], []
+            for metric, pa, nd in COLUMNS:
+                r = by.get((o, group, pa))
+                if r is None:
+                    sim.append("")
+                else:
+                    n = r["successful"]
+                    txt = cell(r[f"{metric}_mean"], r[f"{metric}_std"], n, nd)
+                    if metric == "duration_s" and n < r["runs"]:
+                        txt += f" ({n}/{r['runs']})"
+                    sim.append(txt)
+                v = PAPER_TABLE[o][group]["on" if pa else "off"][metric]
+                paper.append(f"{v[0]:.{nd}f} ± {v[1]:.{nd}f}" if v else "-")
+            lines.append((f"{LABELS[o] + ' (sim)':15}" + "".join(f"{c:^{COLW}}" for c in sim)).rstrip())
+            lines.append((f"{'  (paper)':15}" + "".join(f"{c:^{COLW}}" for c in paper)).rstrip())
+        lines.append("")
+    lines.append("sim: mean ± sample std over the successful runs (one run: its value); (k/n) = k of n runs "
+                 "completed.")
+    lines.append("paper: Table I, mean ± std. #slip is recorded only with PA, as in the paper.")
     return "\n".join(lines)
