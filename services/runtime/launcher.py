@@ -209,12 +209,16 @@ class ProcessGroup:
         """Stop the children called ``names`` (all of them: None) and forget them; their exit codes.
 
         SIGTERM to each (newest first), a shared wait of ``timeout_s``, then SIGKILL for the ones
-        that hang. The other children keep running."""
+        that hang. The other children keep running. A child that our SIGTERM ended by the signal's
+        default action (code -15) had not yet set up its handler, which every service does before it
+        opens anything: a clean stop, reported as 0."""
         wanted = None if names is None else set(names)
         mine = [c for c in self.children if wanted is None or c.name in wanted]
+        termed: set[str] = set()
         for child in reversed(mine):
             if child.alive():
                 child.proc.send_signal(signal.SIGTERM)
+                termed.add(child.name)
         deadline = time.monotonic() + timeout_s
         codes: dict[str, int] = {}
         for child in reversed(mine):
@@ -223,7 +227,8 @@ class ProcessGroup:
             except subprocess.TimeoutExpired:
                 child.proc.kill()
                 child.proc.wait(5)
-            codes[child.name] = child.proc.returncode
+            code = child.proc.returncode
+            codes[child.name] = 0 if code == -signal.SIGTERM and child.name in termed else code
             child.log_file.close()
         self.children = [c for c in self.children if c not in mine]
         return codes
