@@ -6,6 +6,8 @@ Subcommands are imported lazily so ``t2h --help`` stays fast and a missing optio
 from __future__ import annotations
 
 import importlib
+import os
+import signal
 import sys
 
 #: name -> (module, one-line description). Each module has ``main(argv) -> int``.
@@ -45,8 +47,31 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+#: Set by the launcher (services/runtime/launcher.py) for its children: its PID.
+LAUNCHER_PID_ENV = "T2H_LAUNCHER_PID"
+
+
+def die_with_launcher() -> None:
+    """A child of ``t2h up`` / ``demo`` / ``experiment`` (which start their children in sessions of
+    their own) is sent SIGTERM by the kernel when its launcher dies, even by SIGKILL, rather than
+    living on as an orphan (Linux; elsewhere nothing happens)."""
+    pid = os.environ.get(LAUNCHER_PID_ENV)
+    if not pid or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if pid.isdigit() and os.getppid() != int(pid):
+        sys.exit(0)  # the launcher was already gone before the request took effect
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    die_with_launcher()
     if not argv or argv[0] in ("-h", "--help", "help"):
         try:
             print(usage())

@@ -89,3 +89,36 @@ def test_port_check_tells_a_listener_from_time_wait_leftovers():
         with pytest.raises(OSError):
             plain.bind(("127.0.0.1", port))
     assert not port_in_use("127.0.0.1", port)  # ... which is not a listener
+
+
+def test_children_stop_when_their_launcher_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    # a launcher of its own (a child Python with a ProcessGroup), then SIGKILL it: nothing cleans up
+    script = ("import sys, time; from pathlib import Path; from t2h.services.runtime.launcher import ProcessGroup; "
+              f"g = ProcessGroup(Path({str(tmp_path / 'logs')!r})); "
+              f"c = g.start('router', ['router', '--set', 'router.listen=[\"tcp/127.0.0.1:{free_port()}\"]']); "
+              "print(c.pid, flush=True); time.sleep(600)")
+    launcher = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    child = int(launcher.stdout.readline())
+    wait_until(lambda: "listening on" in (tmp_path / "logs" / "router.log").read_text(), timeout=60,
+               what="the router up")
+    launcher.send_signal(signal.SIGKILL)
+    launcher.wait(10)
+    launcher.stdout.close()
+
+    def gone() -> bool:
+        try:
+            with open(f"/proc/{child}/stat") as f:
+                return f.read().rsplit(")", 1)[1].split()[0] == "Z"  # exited, waiting for init to reap it
+        except FileNotFoundError:
+            return True
+
+    try:
+        wait_until(gone, timeout=30, what="the orphaned child to stop")
+    finally:
+        if not gone():  # this test's own child, by its PID
+            os.kill(child, signal.SIGKILL)
+    assert "router stopped" in (tmp_path / "logs" / "router.log").read_text()  # by its own SIGTERM handler

@@ -8,7 +8,8 @@ process name: only the PIDs this group started.
 
 Each child runs in a session (process group) of its own, so a Ctrl-C at the terminal reaches only
 the launcher, which then stops the children through :meth:`ProcessGroup.stop` (their exit codes
-read as clean stops, not as killed by the terminal's signal).
+read as clean stops, not as killed by the terminal's signal). A child gets SIGTERM from the kernel
+if the launcher dies without stopping it (``T2H_LAUNCHER_PID``, see :func:`t2h.services.cli.die_with_launcher`).
 
 Supervision (``t2h up``; like compose's restart policy): a child started with a
 :class:`RestartPolicy` that exits is started again after a back-off (1 s, 2 s, 4 s ... at most
@@ -142,6 +143,10 @@ class ProcessGroup:
     def _spawn(self, args: list[str], env: dict[str, str] | None, log_file) -> subprocess.Popen:
         full_env = dict(self.env)
         full_env.update(env or {})
+        # The child asks the kernel for a SIGTERM when we die (services/cli.py): no orphans, even if
+        # this process is killed. The kernel means the thread that forks, so start children from a
+        # thread that lives as long as they should (the owner's main thread).
+        full_env["T2H_LAUNCHER_PID"] = str(os.getpid())
         # start_new_session: the terminal's Ctrl-C goes to the launcher only, which stops the children.
         return subprocess.Popen([sys.executable, "-m", "t2h", *args], env=full_env, stdout=log_file,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
