@@ -18,9 +18,15 @@ $(BIN)/python:
 	@echo "[setup] creating $(VENV) (Python: $$($(PYTHON) --version 2>&1))"
 	@$(PYTHON) -m venv $(VENV)
 
+# pip's own progress, one line per package it fetches and per step, without its bookkeeping lines;
+# the full output is kept in $(VENV)/pip-demo.log, and pip's exit status is make's.
+PIP_LINES := sed -un -e 's/ (from [^)]*)$$//' -e '/^Collecting \|^  Downloading \|^  Using cached \|^Installing collected\|^Successfully installed\|ERROR\|error:/p'
+
 $(DEMO_STAMP): pyproject.toml | $(BIN)/python
-	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib) into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[plot]'
+	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib) into $(VENV):"
+	@echo "[setup] about 420 MB, about a minute from a cold pip cache (once; later runs start at once)"
+	@( $(PIP) install --progress-bar off -e '.[plot]' 2>&1; echo $$? > $(VENV)/.pip-status ) | tee $(VENV)/pip-demo.log | $(PIP_LINES)
+	@test "$$(cat $(VENV)/.pip-status)" = 0 || { echo "[setup] pip failed; its output: $(VENV)/pip-demo.log"; exit 1; }
 	@touch $@
 	@echo "[setup] done: $$(du -sh $(VENV) | cut -f1) in $(VENV)"
 

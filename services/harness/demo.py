@@ -262,11 +262,14 @@ def print_summary(s: dict) -> None:
 #: with a light grip, which holds the grape but cannot pull it off its stem without PA.
 DEMO_PROFILE = "gentle"
 #: Clock speed of the default demo and of --quick (simulated s per wall s).
-DEMO_SPEED, QUICK_SPEED = 2.0, 4.0
+DEMO_SPEED, QUICK_SPEED = 2.0, 3.0
 #: Rough simulated task time of each run (for the time-left estimate only) [s].
 EXPECTED_SIM_S = {False: 45.0, True: 30.0}
 #: Wall time to start a run's processes and to stop them again [s] (time-left estimate only).
 RUN_OVERHEAD_S = 4.0
+#: A run the machine disturbed (tactile feedback gone stale, robot-state gaps: other load starved the
+#: processes, and the operator felt a "slip" that was the machine) is repeated, same seed, this often.
+DISTURBED_REPEATS = 2
 
 
 def stage(t0: float, text: str, stream=sys.stderr) -> None:
@@ -323,6 +326,16 @@ class RunsProgress:
             self.stream.flush()
 
 
+def disturbance(res) -> str:
+    """What the machine did to a run ('' = nothing): stale tactile feedback, robot-state gaps."""
+    parts = []
+    if res.stale_feedback:
+        parts.append(f"tactile feedback stale {res.stale_feedback}x")
+    if res.stalls:
+        parts.append(f"{res.stalls} robot-state gaps (longest {res.max_gap_s:.2f} s)")
+    return ", ".join(parts)
+
+
 def needed_grip_n(obj: str) -> float | None:
     """The grip force [N] at which the fingers' friction (2 mu F) can pull an attached object off its
     stem / out of its port (the attachment's pull plus the weight); None for a free object."""
@@ -375,10 +388,17 @@ def run_pa_demo(out: Path, seed: int = 0, speed: float = DEMO_SPEED, obj: str = 
                 k = "on" if pa else "off"
                 stage(t0, f"run {i + 1}/2, partial autonomy {k.upper()}: starting autonomy "
                           f"({'enabled' if pa else 'disabled'}), commander, world ({obj}) and the operator")
-                progress.begin(i + 1, pa)
                 spec = RunSpec(i, obj, profile, "experienced" if prof.experienced else "non-experienced", pa, 0, seed)
-                res = exp.run(spec, keep_trace=True)
-                progress.end()
+                repeats = 0
+                while True:
+                    progress.begin(i + 1, pa)
+                    res = exp.run(spec, keep_trace=True)
+                    progress.end()
+                    disturbed = disturbance(res)
+                    if not disturbed or repeats == DISTURBED_REPEATS or res.error and not res.operator:
+                        break
+                    repeats += 1
+                    stage(t0, f"run {i + 1}/2: the machine disturbed it ({disturbed}); repeating it, same seed")
                 tr = traces[k] = exp.traces[f"{obj}/{k}"]
                 t_last = max([*tr["t_s"], *tr["object_t_s"], 0.0])
                 steps = task_steps(res.operator.get("events", []), t_last)
@@ -397,6 +417,7 @@ def run_pa_demo(out: Path, seed: int = 0, speed: float = DEMO_SPEED, obj: str = 
                     "slips_while_closing": sum(1 for t in tr["slip_events_s"]
                                                if any(s.name == "close" and s.t0_s <= t < s.t1_s for s in steps)),
                     "wall_s": round(res.wall_s, 1), "exit_codes": res.exit_codes,
+                    "repeats": repeats, "disturbed": disturbance(res),
                 }
                 runs[k]["outcome"] = tr["outcome"] = outcome(pa, runs[k])
                 stage(t0, f"run {i + 1}/2, partial autonomy {k.upper()}: {runs[k]['outcome']}"
@@ -443,8 +464,12 @@ def print_pa_summary(s: dict) -> None:
           f"paper's measurements.\n{textwrap.fill(s['scenario'].rsplit('. SIMULATION', 1)[0] + '.', 100)}\n")
     for k, r in (("OFF", off), ("ON", on)):
         if r is not None:
-            took = f" after {r['duration_s']} s" if r["duration_s"] is not None else ""
-            print(f"  partial autonomy {k + ':':<4} {r['outcome'].replace('placed', 'placed' + took, 1)}")
+            took = f" after {r['duration_s']} s" if r["duration_s"] is not None and r["result"] == "placed" else ""
+            text = r["outcome"].replace(", placed", ", placed" + took, 1) if took else r["outcome"]
+            print(f"  partial autonomy {k + ':':<4} {text}")
+            if r["disturbed"]:
+                print(f"    (disturbed by other load on this machine: {r['disturbed']}; the numbers measure the "
+                      "machine as much as the task)")
     rows = [
         ("task time (simulated)", lambda r: _cell(r["duration_s"], " s", "not completed")),
         ("slipped out of the fingers", lambda r: f"{r['drops']} time{'s' if r['drops'] != 1 else ''}"),

@@ -48,6 +48,9 @@ class RunResult:
     retried: str = ""  # set if the run was repeated (a long-lived process died, or the machine stalled it)
     stalls: int = 0
     max_gap_s: float = 0.0
+    #: Times the haptic feedback went stale during the run (a sensor's frames late: the machine, not
+    #: the task; the operator feels f drop to 0). Recorded; the demo repeats such a run.
+    stale_feedback: int = 0
 
     def row(self) -> dict:
         d = dataclasses.asdict(self.spec)
@@ -93,6 +96,8 @@ class Recorder:
             self.width: float | None = None
             self.t_last: int | None = None
             self.stalls = 0  # robot-state gaps longer than STALL_S (the machine starved a process)
+            self.stale_feedback = 0  # feedback turning stale (a sensor's frames late) after the start
+            self._fb_stale = False
             self.max_gap_s = 0.0
             self.trace: list[tuple[int, float]] = []
             # with keep_trace: (stamp, gripper width [m]); (stamp, grip force [N], slide [m], held, dropped)
@@ -173,6 +178,10 @@ class Recorder:
             return
         with self.lock:
             self.f = m.amplitude
+            stale = bool(m.stale_sensors) or m.state == "stale"
+            if stale and not self._fb_stale and self.t_first_ctl is not None:
+                self.stale_feedback += 1
+            self._fb_stale = stale
             if self.keep_trace and self.t_first_ctl is not None:
                 self.trace.append((m.header.stamp_ns, m.amplitude))
 
@@ -190,6 +199,7 @@ class Recorder:
             res.damaged = self.damaged
             res.max_force_n = round(self.max_force, 3)
             res.stalls, res.max_gap_s = self.stalls, round(self.max_gap_s, 3)
+            res.stale_feedback = self.stale_feedback
 
     def feedback_trace(self, label: str) -> dict:
         """f over the run and its events, in s since the operator's first controller state; also the
