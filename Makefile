@@ -56,7 +56,8 @@ test: lint
 bench: $(DEMO_STAMP)
 	$(BIN)/t2h bench
 
-docs: $(DEMO_STAMP)
+docs: $(TEST_STAMP)
+	$(BIN)/python -m tests.test_cli_docs --write   # the command outputs quoted in docs/ (tests/test_cli_docs.py checks them)
 	$(BIN)/t2h keys   # the key table; docs/keys.md holds it (tests/test_schemas.py checks it is current)
 
 clean:

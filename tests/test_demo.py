@@ -29,7 +29,7 @@ def test_outcome_says_what_happened_to_the_object():
     run = {"drops": 1, "result": "placed", "slips": 0, "tightens": 0}
     assert outcome(False, run) == "slipped out of the fingers once, re-grasped harder, placed"
     run = {"drops": 0, "result": "placed", "slips": 2, "tightens": 2}
-    assert outcome(True, run) == "held all the way, placed; 2 slips detected, 2 tightenings"
+    assert outcome(True, run) == "held all the way, placed; 2 slips detected"
     assert outcome(False, {"drops": 2, "result": "gave_up"}).startswith("slipped out of the fingers 2 times, not placed")
 
 

@@ -392,6 +392,7 @@ def run_pa_demo(out: Path, seed: int = 0, speed: float = DEMO_SPEED, obj: str = 
                 repeats = 0
                 while True:
                     progress.begin(i + 1, pa)
+                    health.pop("commander", None)  # this run's commander reports its own counters
                     res = exp.run(spec, keep_trace=True)
                     progress.end()
                     disturbed = disturbance(res)
@@ -410,6 +411,9 @@ def run_pa_demo(out: Path, seed: int = 0, speed: float = DEMO_SPEED, obj: str = 
                     "error": "" if res.error.startswith("operator:") else res.error,
                     "duration_s": None if res.duration_s is None else round(res.duration_s, 1),
                     "drops": res.drops, "slips": res.slips, "tightens": res.tightens,
+                    # the commander applies a tightening only while the operator is not driving the gripper
+                    "tightens_applied": (health["commander"].counters.get("tighten_applied")
+                                         if "commander" in health else None),
                     "slip_onsets": res.slip_onsets, "regrips": int(res.operator.get("regrips", 0)),
                     "max_slide_mm": round(max(tr["slide_m"] or [0.0]) * 1000, 1),
                     "min_opening_cm": None if res.min_opening_m is None else round(res.min_opening_m * 100, 2),
@@ -475,7 +479,8 @@ def print_pa_summary(s: dict) -> None:
         ("slipped out of the fingers", lambda r: f"{r['drops']} time{'s' if r['drops'] != 1 else ''}"),
         ("PA slip detections", lambda r: (f"{r['slips']}" + (f" ({r['slips_while_closing']} while closing)"
                                                                if r["slips_while_closing"] else "")) if r["pa"] else "-"),
-        ("PA tightenings (1 mm each)", lambda r: f"{r['tightens']}" if r["pa"] else "-"),
+        ("PA tightenings (1 mm each)", lambda r: (f"{r['tightens']} asked, {_cell(r['tightens_applied'])} applied"
+                                                  if r["pa"] else "-")),
         ("operator's own regrips", lambda r: f"{r['regrips']}"),
         ("min. gripper opening", lambda r: _cell(r["min_opening_cm"], " cm")),
         ("max. grip force", lambda r: f"{r['max_grip_force_n']:.2f} N" + (" DAMAGED" if r["damaged"] else "")),

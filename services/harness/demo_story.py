@@ -73,7 +73,7 @@ def outcome(pa: bool, run: dict) -> str:
         what = f"not placed ({run['result']})"
     if pa:
         n = run["slips"]
-        what += f"; {n} slip{'s' if n != 1 else ''} detected, {run['tightens']} tightening{'s' if run['tightens'] != 1 else ''}"
+        what += f"; {n} slip{'s' if n != 1 else ''} detected"
     return what
 
 
@@ -132,7 +132,9 @@ def plot_runs(runs: dict[str, dict], path: Path, title: str, needed_grip_n: floa
         for i, t in enumerate([t for t in tr["slip_events_s"] if t not in closing]):
             ax_f.axvline(t, color="tab:blue", ls="--", lw=1.4, label="PA slip detection" if i == 0 else None)
         for i, t in enumerate(tr["tightens_s"]):
-            ax_w.axvline(t, color="tab:green", ls="--", lw=1.0, label="PA tightens by 1 mm" if i == 0 else None)
+            ax_w.axvline(t, color="tab:green", ls="--", lw=1.0,
+                         label="PA asks to tighten by 1 mm (applied unless the operator drives the gripper)"
+                         if i == 0 else None)
         for i, t in enumerate(tr["drops_s"]):
             for ax in (ax_f, ax_s):
                 ax.axvline(t, color="black", ls="-", lw=1.6,

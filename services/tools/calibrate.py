@@ -58,7 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     if result is None:
         return 1
     etas = ", ".join(f"{sid} eta={sc.eta:.4f}" for sid, sc in sorted(result.sensors.items()) if sc.eta is not None)
-    print(f"calibration {result.calibration_id}: {result.state}; {etas}; {result.message}")
+    # the haptics service's message repeats the etas when all went well; it says why otherwise
+    why = "" if result.state == "calibrated" else f"; {result.message}"
+    print(f"calibration {result.calibration_id}: {result.state}; {etas}{why}")
     return 0 if result.state == "calibrated" else 1
 
 

@@ -136,10 +136,10 @@ PROFILES: dict[str, OperatorProfile] = {
         # grip: they stop closing as soon as the vibration feels firm, with no extra squeeze. Enough to
         # hold the grape, not to pull it off its stem: without PA it slides out of the fingers.
         OperatorProfile("gentle", True, reaction_s=0.2, reaction_sd_s=0.03, hand_gain_per_s=1.3,
-                        hand_speed_mps=0.065, hand_speed_sd=0.08, tremor_mps=0.003, target_f=0.5, target_f_sd=0.02,
-                        slip_drop=0.25, regrip_extra_f=0.05, regrip_s=0.3, extra_squeeze_s=0.0, see_slide_m=0.006,
+                        hand_speed_mps=0.065, hand_speed_sd=0.08, tremor_mps=0.003, target_f=0.46, target_f_sd=0.02,
+                        slip_drop=0.25, regrip_extra_f=0.05, regrip_s=0.3, extra_squeeze_s=0.0, see_slide_m=0.01,
                         preclose=True, preclose_margin_m=0.008, settle_s=0.6, settle_sd_s=0.15, position_tol_m=0.006,
-                        pull_speed_mps=0.012, hesitation_s=0.8,
+                        pull_speed_mps=0.01, hesitation_s=0.8,
                         description="familiar with T2H, quick and steady, but a light grip with no extra squeeze"),
     )
 }
