@@ -164,6 +164,35 @@ def test_recorder_measures_on_message_stamps():
     rec.close()
 
 
+def test_recorder_keeps_the_runs_time_series_and_counts_stale_feedback_while_held():
+    from t2h.schemas.messages import GraspTighten
+
+    s = FakeSession()
+    rec = Recorder(s)
+    ctl, robot, obj = keys.controller_state(ROBOT, "right"), keys.robot_state(ROBOT), keys.sim_object(ROBOT)
+    fb, tighten = keys.haptic_feedback(ROBOT), keys.grasp_tighten(ROBOT)
+    rec.reset(keep_trace=True)
+    rec.start()
+    s.put(ctl, ControllerState(header=h(0, 10.0), hand="right", app="t"))
+    s.put(fb, HapticFeedback(header=h(0, 10.1), amplitude=0.0, stale_sensors=["left"]))  # not held yet: not counted
+    s.put(fb, HapticFeedback(header=h(1, 10.2), amplitude=0.0))
+    s.put(robot, RobotState(header=h(0, 10.5), backend="kinematic", position_m=(0.4, 0.0, 0.1), gripper_width_m=0.018))
+    s.put(obj, ObjectState(header=h(0, 10.6), object_id="grape", position_m=(0.4, 0.0, 0.1), held=True,
+                           grip_force_n=1.1, slip_m=0.002))
+    s.put(tighten, GraspTighten(header=h(0, 10.7), delta_m=0.001, grasp_id=1, slip_count=1))
+    for i, stale in enumerate((["left"], ["left"], [], ["right"])):  # two stale periods while held
+        s.put(fb, HapticFeedback(header=h(2 + i, 11.0 + i * 0.1), amplitude=0.5, stale_sensors=stale))
+    rec.stop()
+    res = RunResult(build_protocol(["grape"], quick=True)[0])
+    rec.measure(res)
+    assert res.stale_feedback == 2 and res.tightens == 1
+    tr = rec.feedback_trace("grape")
+    assert tr["width_t_s"] == [pytest.approx(0.5)] and tr["width_m"] == [0.018]
+    assert tr["grip_force_n"] == [1.1] and tr["slide_m"] == [0.002] and tr["held"] == [True]
+    assert tr["tightens_s"] == [pytest.approx(0.7)]
+    rec.close()
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):

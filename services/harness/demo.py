@@ -269,7 +269,7 @@ EXPECTED_SIM_S = {False: 45.0, True: 30.0}
 RUN_OVERHEAD_S = 4.0
 #: A run the machine disturbed (tactile feedback gone stale, robot-state gaps: other load starved the
 #: processes, and the operator felt a "slip" that was the machine) is repeated, same seed, this often.
-DISTURBED_REPEATS = 2
+DISTURBED_REPEATS = 1
 
 
 def stage(t0: float, text: str, stream=sys.stderr) -> None:
@@ -330,7 +330,7 @@ def disturbance(res) -> str:
     """What the machine did to a run ('' = nothing): stale tactile feedback, robot-state gaps."""
     parts = []
     if res.stale_feedback:
-        parts.append(f"tactile feedback stale {res.stale_feedback}x")
+        parts.append(f"tactile feedback stale {res.stale_feedback}x while the grape was held")
     if res.stalls:
         parts.append(f"{res.stalls} robot-state gaps (longest {res.max_gap_s:.2f} s)")
     return ", ".join(parts)

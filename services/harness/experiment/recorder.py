@@ -48,8 +48,8 @@ class RunResult:
     retried: str = ""  # set if the run was repeated (a long-lived process died, or the machine stalled it)
     stalls: int = 0
     max_gap_s: float = 0.0
-    #: Times the haptic feedback went stale during the run (a sensor's frames late: the machine, not
-    #: the task; the operator feels f drop to 0). Recorded; the demo repeats such a run.
+    #: Times the haptic feedback went stale while the object was held (a sensor's frames late: the
+    #: machine, not the task; the operator feels f drop to 0). Recorded; the demo repeats such a run.
     stale_feedback: int = 0
 
     def row(self) -> dict:
@@ -96,7 +96,7 @@ class Recorder:
             self.width: float | None = None
             self.t_last: int | None = None
             self.stalls = 0  # robot-state gaps longer than STALL_S (the machine starved a process)
-            self.stale_feedback = 0  # feedback turning stale (a sensor's frames late) after the start
+            self.stale_feedback = 0  # feedback turning stale (a sensor's frames late) while held
             self._fb_stale = False
             self.max_gap_s = 0.0
             self.trace: list[tuple[int, float]] = []
@@ -179,7 +179,7 @@ class Recorder:
         with self.lock:
             self.f = m.amplitude
             stale = bool(m.stale_sensors) or m.state == "stale"
-            if stale and not self._fb_stale and self.t_first_ctl is not None:
+            if stale and not self._fb_stale and self.t_first_ctl is not None and self.held:
                 self.stale_feedback += 1
             self._fb_stale = stale
             if self.keep_trace and self.t_first_ctl is not None:
