@@ -17,7 +17,7 @@ from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.launcher import port_in_use
 from t2h.services.runtime.service import open_session
 
-from .util import ROOT, Collector, commander_has_stream, free_port, wait_until
+from .util import LOADED_WATCHDOG_MS, ROOT, Collector, commander_has_stream, free_port, wait_until
 
 SERVICES = {"sensor", "haptics", "autonomy", "commander", "quest_bridge", "world"}
 
@@ -84,7 +84,8 @@ class Up:
 @pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_up_sim_starts_everything_and_stops_on_sigint_then_starts_again(tmp_path):
-    up = Up(tmp_path)
+    # the watchdog widened, as in every test not about it (a loaded machine stalls the app's stream)
+    up = Up(tmp_path, "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}")
     session = None
     try:
         out = up.wait_up()
@@ -101,7 +102,7 @@ def test_up_sim_starts_everything_and_stops_on_sigint_then_starts_again(tmp_path
         wait_until(lambda: SERVICES | {"up"} <= services, timeout=40, what=f"health from {SERVICES} and up (got {services})")
         # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
         wait_until(lambda: (m := feedback.last()) and m.state == "active", timeout=30, what="calibrated feedback")
-        assert feedback.last().amplitude == 0.0
+        assert feedback.last().amplitude < 0.05  # nothing touches (a few noise pixels may pass eta)
         wait_until(lambda: (m := robot.last()) and m.backend == "kinematic", what="kinematic robot state")
         # the grasp scene: the gripper starts open around the plum, a few mm wider than it
         from t2h.services.sim import objects
@@ -206,7 +207,8 @@ def test_up_restarts_a_killed_commander_and_bridge_and_nothing_restarts_into_mot
 
     # The watchdog widened as in the other tests that are not about it (a loaded machine stalls streams);
     # a dead bridge still trips it, long before the restarted bridge is up.
-    up = Up(tmp_path, "--set", "haptics.alpha=500", "--set", "commander.safety.watchdog_timeout_ms=1000")
+    up = Up(tmp_path, "--set", "haptics.alpha=500",
+            "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}")
     session = app = None
     try:
         up.wait_up()

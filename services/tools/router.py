@@ -63,7 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     log.info("router %s listening on %s%s", session.zid(), ", ".join(zc.listen),
              f", connected to {', '.join(zc.connect)}" if zc.connect else "")
     try:
-        stop.wait()
+        # Polled: a signal that the kernel hands to one of zenoh's threads does not wake a main thread
+        # blocked in an untimed wait, so its handler would not run (seen as a router killed after the
+        # launcher's grace period).
+        while not stop.wait(0.25):
+            pass
     finally:
         session.close()
     log.info("router stopped")
