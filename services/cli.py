@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"t2h: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        print(f"t2h: unknown command {name}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
     try:

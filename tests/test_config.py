@@ -109,3 +109,28 @@ def test_every_option_of_every_service_is_described(cmd):
     assert len(options) >= 10, out.stdout  # the shared options alone are more
     bare = [line.strip() for line in options if line.endswith(")  ")]  # "(type)" with an empty description
     assert not bare, f"{cmd}: options without a description: {bare}"
+
+
+def test_help_shows_the_papers_value_in_a_column_of_its_own():
+    from typing import Annotated, Literal
+
+    from pydantic import Field
+
+    from t2h.services.runtime.config import Frozen, _type_name, describe, paper_value
+
+    assert paper_value("gain alpha [-] (paper: 1000)") == ("gain alpha [-]", "1000")
+    assert paper_value("frames [frames] (paper: N=10)") == ("frames [frames]", "N=10")
+    assert paper_value("no value here (authors: 1)") == ("no value here (authors: 1)", None)
+
+    class Table(Frozen):
+        alpha: float = Field(1000.0, description="gain alpha [-] (paper: 1000)")
+        mode: Literal["a", "b"] = Field("a", description="a mode")
+        corner: tuple[Annotated[float, Field(allow_inf_nan=False)], float] = Field((0.0, 1.0), description="a corner [m]")
+
+    lines = describe(Table, prefix="t.")
+    alpha = next(x for x in lines if x.strip().startswith("t.alpha"))
+    mode = next(x for x in lines if x.strip().startswith("t.mode"))
+    assert "paper: 1000" in alpha and "(paper" not in alpha
+    assert alpha.index("(float)") == mode.index("('a'|'b')")  # the paper column keeps the rest aligned
+    assert _type_name(Table.model_fields["corner"].annotation) == "tuple[float, float]"  # no FieldInfo reprs
+    assert _type_name(float | None) == "float | None"

@@ -148,7 +148,7 @@ def load_settings(
             others = known_sections() if others is None else others
             if key in others and isinstance(value, dict):
                 continue  # another service's table
-            raise ConfigError(f"config file {path}: unknown key {key!r}")
+            raise ConfigError(f"config file {path}: unknown key {key} (not a shared key nor a service's table)")
     env = os.environ if env is None else env
     for name, raw_value in sorted(env.items()):
         if not name.startswith("T2H_") or name in ("T2H_CONFIG",):
@@ -159,11 +159,11 @@ def load_settings(
         _set_path(data, path_parts, parse_value(raw_value))
     for item in overrides or []:
         if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected key=value")
+            raise ConfigError(f"--set {item}: expected key=value")
         key, raw_value = item.split("=", 1)
         parts = key.strip().split(".")
         if parts[0] not in fields:
-            raise ConfigError(f"--set {key!r}: unknown key (see --help)")
+            raise ConfigError(f"--set {key}: unknown key (see --help)")
         _set_path(data, parts, parse_value(raw_value.strip()))
     try:
         return model.model_validate(data)

@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     for s in missing:
         print(f"not alive: {s}", file=sys.stderr)
     if not wanted and not alive:
-        print(f"no T2H service alive for robot {settings.robot!r}", file=sys.stderr)
+        print(f"no T2H service alive for robot {settings.robot}", file=sys.stderr)
         return 1
     return 1 if missing else 0
 
