@@ -8,11 +8,15 @@ PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO_STAMP := $(VENV)/.t2h-demo
 TEST_STAMP := $(VENV)/.t2h-test
 
-.PHONY: demo test lint bench venv clean docs
+.PHONY: demo test lint bench venv clean docs toxiproxy
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
-# may load headless; openssl for the WAN test's certificates.
-TEST_DEBS := libegl1 libgl1 openssl
+# may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests;
+# chromium for the console's browser tests.
+TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium
+# Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
+# fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
+TOXIPROXY := github.com/Shopify/toxiproxy/v2/cmd/server@v2.11.0
 
 $(BIN)/python:
 	@echo "[setup] creating $(VENV) (Python: $$($(PYTHON) --version 2>&1))"
@@ -23,9 +27,9 @@ $(BIN)/python:
 PIP_LINES := sed -un -e 's/ (from [^)]*)$$//' -e '/^Collecting \|^  Downloading \|^  Using cached \|^Installing collected\|^Successfully installed\|ERROR\|error:/p'
 
 $(DEMO_STAMP): pyproject.toml | $(BIN)/python
-	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib) into $(VENV):"
+	@echo "[setup] installing T2H and what the demo needs (numpy, OpenCV, Zenoh, pydantic, matplotlib, mcap) into $(VENV):"
 	@echo "[setup] about 420 MB, about a minute from a cold pip cache (once; later runs start at once)"
-	@( $(PIP) install --progress-bar off -e '.[plot]' 2>&1; echo $$? > $(VENV)/.pip-status ) | tee $(VENV)/pip-demo.log | $(PIP_LINES)
+	@( $(PIP) install --progress-bar off -e '.[plot,record]' 2>&1; echo $$? > $(VENV)/.pip-status ) | tee $(VENV)/pip-demo.log | $(PIP_LINES)
 	@test "$$(cat $(VENV)/.pip-status)" = 0 || { echo "[setup] pip failed; its output: $(VENV)/pip-demo.log"; exit 1; }
 	@touch $@
 	@echo "[setup] done: $$(du -sh $(VENV) | cut -f1) in $(VENV)"
@@ -36,10 +40,10 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "[setup] installing$$missing (Debian packages for the tests)"; \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
-	  else echo "warning: missing Debian packages$$missing (franky-sim tests may fail): apt-get install$$missing"; fi; \
+	  else echo "warning: missing Debian packages$$missing (franky-sim and console browser tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting and simulated-robot extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot, console and recording extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console,record]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)
@@ -50,7 +54,15 @@ demo: $(DEMO_STAMP)
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check .
 
-test: lint
+toxiproxy:
+	@bin="$$(go env GOPATH 2>/dev/null)/bin/server"; \
+	if ! "$$bin" -version 2>/dev/null | grep -q toxiproxy; then \
+	  if command -v go >/dev/null; then echo "[setup] installing Toxiproxy v2.11.0 (go install $(TOXIPROXY))"; \
+	    go install $(TOXIPROXY); \
+	  else echo "warning: Go is missing: tests/test_sites.py needs Toxiproxy (go install $(TOXIPROXY))"; fi; \
+	fi
+
+test: lint toxiproxy
 	$(BIN)/python -m pytest
 
 bench: $(DEMO_STAMP)

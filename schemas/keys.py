@@ -106,6 +106,8 @@ class KeySpec:
 TACTILE_FRAME = KeySpec("tactile/{sensor}/frame", m.TactileFrame, "sensor", IMAGES, "raw image, edge host")
 TACTILE_JPEG = KeySpec("tactile/{sensor}/jpeg", m.TactileFrame, "sensor", IMAGES, "JPEG image, thin links (opt-in)")
 TACTILE_CONTACT = KeySpec("tactile/{sensor}/contact", m.SensorContact, "haptics", STATE, "p per sensor, each frame")
+TACTILE_VARIATION = KeySpec("tactile/{sensor}/variation", m.VariationImage, "haptics", IMAGES,
+                            "Algorithm 1's binary image, a few Hz, computed only while subscribed (views)")
 HAPTIC_FEEDBACK = KeySpec("haptics/feedback", m.HapticFeedback, "haptics", FEEDBACK, "f per frame, 20 Hz when idle")
 CALIBRATION_STATUS = KeySpec("haptics/calibration", m.CalibrationStatus, "haptics", EVENT, "progress and result")
 CALIBRATE = KeySpec("ctl/haptics/calibrate", m.CalibrationRequest, "any (commander: B button)", REQUEST,
@@ -113,6 +115,9 @@ CALIBRATE = KeySpec("ctl/haptics/calibrate", m.CalibrationRequest, "any (command
 CONTROLLER_STATE = KeySpec("operator/{hand}/controller", m.ControllerState, "quest-bridge / script-operator / "
                            "sim-operator", CONTROL, "robot frame, at the app's rate",
                            readers={"commander": CONTROL_FIFO})
+BRIDGE_ADMIN = KeySpec("ctl/quest_bridge/admin", m.BridgeRequest, "operator tools (`t2h quest-bridge pair`, "
+                       "`takeover`, `status`), the console", REQUEST,
+                       "subscriber and queryable; the query replies with a BridgeStatus")
 ROBOT_STATE = KeySpec("robot/state", m.RobotState, "commander", STATE, ">= 100 Hz")
 ROBOT_COMMAND = KeySpec("robot/command", m.OperatorCommand, "commander", STATE, "command actually applied")
 GRASP_TIGHTEN = KeySpec("ctl/robot/tighten", m.GraspTighten, "autonomy", REQUEST, "one per slip")
@@ -128,8 +133,9 @@ HEALTH_KEY = KeySpec("health/{service}/{instance}", m.Health, "every service", H
 ALIVE = KeySpec("alive/{service}/{instance}", None, "every service", HEALTH, "liveliness token")
 
 KEY_TABLE: tuple[KeySpec, ...] = (
-    TACTILE_FRAME, TACTILE_JPEG, TACTILE_CONTACT, HAPTIC_FEEDBACK, CALIBRATION_STATUS, CALIBRATE, CONTROLLER_STATE,
-    ROBOT_STATE, ROBOT_COMMAND, GRASP_TIGHTEN, ESTOP, AUTONOMY_ENABLE, AUTONOMY_STATE, SLIP_EVENT, SIM_CONTACT,
+    TACTILE_FRAME, TACTILE_JPEG, TACTILE_CONTACT, TACTILE_VARIATION, HAPTIC_FEEDBACK, CALIBRATION_STATUS, CALIBRATE,
+    CONTROLLER_STATE, BRIDGE_ADMIN, ROBOT_STATE, ROBOT_COMMAND, GRASP_TIGHTEN, ESTOP, AUTONOMY_ENABLE, AUTONOMY_STATE,
+    SLIP_EVENT, SIM_CONTACT,
     SIM_OBJECT, HEALTH_KEY, ALIVE,
 )
 
@@ -145,6 +151,11 @@ def tactile_jpeg(robot: str, sensor: str) -> str:
 
 def tactile_contact(robot: str, sensor: str) -> str:
     return TACTILE_CONTACT.key(robot, sensor=sensor)
+
+
+def tactile_variation(robot: str, sensor: str) -> str:
+    """Algorithm 1's binary images of one sensor (published only while someone subscribes)."""
+    return TACTILE_VARIATION.key(robot, sensor=sensor)
 
 
 def tactile_frames_all(robot: str) -> str:
@@ -168,6 +179,11 @@ def controller_state(robot: str, hand: str) -> str:
     if hand not in ("left", "right"):
         raise ValueError(f"hand {hand!r} must be 'left' or 'right'")
     return CONTROLLER_STATE.key(robot, hand=hand)
+
+
+def bridge_admin(robot: str) -> str:
+    """The quest bridge's admin requests (pairing, takeover, status): a subscriber *and* a queryable."""
+    return BRIDGE_ADMIN.key(robot)
 
 
 def robot_state(robot: str) -> str:
@@ -213,6 +229,48 @@ def health(robot: str, service: str, instance: str) -> str:
 
 def health_all(robot: str) -> str:
     return _k(robot, "health", "**")
+
+
+def robot_all(robot: str) -> str:
+    """``t2h/<robot>/**``: every stream of one robot (recorder, view)."""
+    return _k(robot, "**")
+
+
+def robot_prefix(robot: str) -> str:
+    """``t2h/<robot>/``: what every key of one robot starts with."""
+    return _k(robot) + "/"
+
+
+def below(robot: str, pattern: str) -> str:
+    """A key expression below ``t2h/<robot>/`` from a user's pattern (``tactile/**``, ``haptics/feedback``):
+    each chunk an id, ``*`` or ``**``; raises ValueError otherwise."""
+    chunks = pattern.strip("/").split("/")
+    if not pattern.strip("/") or any(not (c in ("*", "**") or _ID.match(c)) for c in chunks):
+        raise ValueError(f"key pattern {pattern!r}: chunks must be ids, * or ** (e.g. tactile/**)")
+    return _k(robot, *chunks)
+
+
+def spec_of(robot: str, key: str) -> KeySpec | None:
+    """The :class:`KeySpec` a concrete key was built from (None for a key of no spec)."""
+    prefix = robot_prefix(robot)
+    if not key.startswith(prefix):
+        return None
+    rest = key[len(prefix):]
+    for rx, spec in _spec_patterns():
+        if rx.match(rest):
+            return spec
+    return None
+
+
+_PATTERNS: list[tuple[re.Pattern, KeySpec]] = []
+
+
+def _spec_patterns() -> list[tuple[re.Pattern, KeySpec]]:
+    if not _PATTERNS:
+        for spec in KEY_TABLE:
+            rx = re.sub(r"\\\{(\w+)\\\}", "[a-z0-9_]{1,64}", re.escape(spec.template))
+            _PATTERNS.append((re.compile(f"^{rx}$"), spec))
+    return _PATTERNS
 
 
 def alive(robot: str, service: str, instance: str) -> str:

@@ -79,6 +79,29 @@ class SensorContact(Message):
     compat: Literal["paper", "authors-code"] = Field(default="paper", description="detector variant (haptics.compat)")
 
 
+class VariationImage(Message):
+    """Algorithm 1's binary image B of one frame (255 where the difference to the reference is at
+    least eta), for a live view: published by the haptics service at a reduced rate, and only while
+    someone subscribes to it."""
+
+    SCHEMA = "t2h.VariationImage"
+    VERSION = 1
+
+    header: Header  # stamp_ns = acquisition stamp of the tactile frame it was computed from
+    sensor_id: Id
+    height: int = Field(ge=1, le=MAX_IMAGE_SIDE)
+    width: int = Field(ge=1, le=MAX_IMAGE_SIDE)
+    p: Unit = Field(description="variation ratio of the same frame, [0,1]")
+    data: bytes = Field(description="height x width bytes, 0 or 255 (mono8)")
+
+    @model_validator(mode="after")
+    def _check_size(self) -> "VariationImage":
+        if len(self.data) != self.height * self.width:
+            raise ValueError(f"mono8 {self.width}x{self.height} needs {self.height * self.width} bytes, "
+                             f"got {len(self.data)}")
+        return self
+
+
 class HapticFeedback(Message):
     """Algorithm 2's output: the vibration the operator should feel."""
 
@@ -190,6 +213,60 @@ class ControllerState(Message):
     app: str = Field(default="", max_length=64, description="which app / transport produced it")
     session: int = Field(default=0, ge=0, description="which connection of that app: changes when another app "
                          "takes the controls (the commander then requires the deadman to be pressed again)")
+
+
+class BridgeRequest(Message):
+    """The operator's say over the headset port (``t2h quest-bridge pair`` / ``takeover`` / ``status``,
+    the console): pair or unpair a headset address, hand the controls to a connection."""
+
+    SCHEMA = "t2h.BridgeRequest"
+    VERSION = 1
+
+    header: Header
+    action: Literal["status", "pair", "unpair", "takeover"] = "status"
+    address: str = Field(default="", max_length=64, description="pair/unpair: the headset's IP address; "
+                         "takeover: the address whose newest streaming connection takes the controls")
+    connection: int = Field(default=0, ge=0, description="takeover: this connection (0: by address)")
+
+
+class BridgeConnection(pydantic.BaseModel):
+    """One app connection as the bridge sees it."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    connection: int = Field(ge=0, description="connection id (ControllerState.session when it drives)")
+    peer: str = Field(max_length=80, description="address:port")
+    app: str = Field(default="", max_length=64)
+    registered: bool = False
+    streaming: bool = False
+    streamed_ms: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
+    owner: bool = False
+
+
+class PairingRequest(pydantic.BaseModel):
+    """An unknown headset address that tried to connect and waits for the operator to pair it."""
+
+    model_config = pydantic.ConfigDict(frozen=True, extra="forbid")
+
+    address: str = Field(max_length=64)
+    attempts: int = Field(ge=1)
+    first_seen_s_ago: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    last_seen_s_ago: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+
+
+class BridgeStatus(Message):
+    """The bridge's answer to a :class:`BridgeRequest`: what it did, and who is connected / asks in."""
+
+    SCHEMA = "t2h.BridgeStatus"
+    VERSION = 1
+
+    header: Header
+    ok: bool = True
+    message: str = Field(default="", max_length=500)
+    connections: list[BridgeConnection] = Field(default_factory=list, max_length=256)
+    pending: list[PairingRequest] = Field(default_factory=list, max_length=64)
+    paired: list[str] = Field(default_factory=list, max_length=256)
+    allow: list[str] = Field(default_factory=list, max_length=258, description="allowed without pairing")
 
 
 class OperatorCommand(Message):
@@ -325,12 +402,15 @@ class ObjectState(Message):
 ALL_MESSAGES: tuple[type[Message], ...] = (
     TactileFrame,
     SensorContact,
+    VariationImage,
     HapticFeedback,
     CalibrationRequest,
     CalibrationStatus,
     Health,
     SimContact,
     ControllerState,
+    BridgeRequest,
+    BridgeStatus,
     OperatorCommand,
     GraspTighten,
     EStop,

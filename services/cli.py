@@ -22,7 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "script-operator": ("t2h.services.command.script_operator.service",
                         "plays a script (a timeline of controller states) as the operator"),
     "world": ("t2h.services.sim.service", "simulated object between the fingers"),
-    "press": ("t2h.services.sim.press", "scripted press-and-release of a simulated object on the sim gels"),
+    "console": ("t2h.services.console.service", "the operator's web page: live view, calibrate, autonomy, E-stop"),
+    "press": ("t2h.services.sim.press.service", "scripted press-and-release of a simulated object on the sim gels"),
     # the harness (starts and drives services)
     "up": ("t2h.services.harness.up", "start every service as separate processes"),
     "demo": ("t2h.services.harness.demo", "run the whole simulated loop, print a summary and plot feedback"),
@@ -32,7 +33,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     # tools
     "calibrate": ("t2h.services.tools.calibrate", "ask the haptics service to calibrate and wait for it"),
     "health": ("t2h.services.tools.health", "which services are alive, and their health messages"),
-    "record": ("t2h.services.tools.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    "record": ("t2h.services.recorder.service", "record every stream (or a subset) into one MCAP file; --info FILE"),
+    "inspect": ("t2h.services.tools.inspect", "what an MCAP recording holds: streams, counts, rates, gaps"),
+    "replay": ("t2h.services.tools.replay", "republish a recording on Zenoh; through haptics/autonomy, compare f"),
+    "sample-session": ("t2h.services.tools.sample_session", "record the small grasp-with-slip session of the replay test"),
+    "view": ("t2h.services.tools.view", "live Foxglove WebSocket view of a running system (loopback by default)"),
+    "certs": ("t2h.services.tools.certs", "make the lab CA, each site's certificate and the passwords (mTLS, ACL)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),
     "bench": ("t2h.bench.__main__", "benchmarks (ratios against a baseline measured in the same run)"),
@@ -95,5 +101,28 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def exit_now(rc: int) -> None:
+    """End the process with ``rc`` once a command has returned: every service has closed its session
+    and its files by then. The interpreter's own teardown is skipped on purpose: it was seen to
+    block for seconds in the finalizers of Zenoh objects (garbage collection at exit, on a loaded
+    machine), long enough for a launcher's stop timeout to SIGKILL a process that had stopped
+    cleanly."""
+    import logging
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    logging.shutdown()
+    os._exit(rc)
+
+
+def run() -> None:
+    """The process entry point (the ``t2h`` console script and ``python -m t2h``)."""
+    exit_now(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -1,14 +1,37 @@
 """Fixtures: an in-process Zenoh router on a free loopback port, client sessions, settings builders."""
 from __future__ import annotations
 
+import os
 import time
 
 import pytest
+import zenoh
 
 from t2h.services.runtime.config import ZenohConfig, load_settings
 from t2h.services.runtime.service import open_session
+from t2h.services.tools.router import RouterConfig, router_config
 
 from .util import free_port
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _session_state_dir(tmp_path_factory):
+    """The same for processes that module- or session-scoped fixtures start (before any test's own folder)."""
+    old = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    yield
+    if old is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = old
+
+
+@pytest.fixture(autouse=True)
+def _state_dir(tmp_path, monkeypatch):
+    """Each test keeps service state (the stored calibration, paired headsets) in its own folder:
+    nothing leaks between tests or into the user's ~/.local/state (services and their children
+    resolve ``"auto"`` paths from XDG_STATE_HOME)."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
 
 
 @pytest.fixture
@@ -16,7 +39,7 @@ def router():
     """A Zenoh router listening on 127.0.0.1:<free port>; yields its endpoint string."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    session = open_session(ZenohConfig(mode="router", listen=[endpoint], connect=[]))
+    session = zenoh.open(router_config(RouterConfig(listen=[endpoint])))
     try:
         yield endpoint
     finally:

@@ -172,16 +172,16 @@ def test_core_axis_maps_ownership_and_haptic_targets():
             parse_axes(bad)
 
     core = BridgeCore(ownership="all", haptics_to="owner", refresh_period_ms=500.0, feedback_max_age_ms=1000.0,
-                      require_haptics_alive=False)
+                      require_haptics_alive=False, claim_after_ms=0.0, owner_timeout_ms=5000.0)
     for cid in (1, 2, 3):
         core.add_client(cid, f"peer{cid}")
-    assert core.update(1, "quest2ros", [HandUpdate("right", index_trigger=2.0)])[0]["index_trigger"] == 1.0
-    core.update(2, "quest2ros", [HandUpdate("right", button_a=True)])
+    assert core.update(1, "quest2ros", [HandUpdate("right", index_trigger=2.0)], 0)[0]["index_trigger"] == 1.0
+    core.update(2, "quest2ros", [HandUpdate("right", button_a=True)], 0)
     assert core.owners == (1, 2)  # client 3 never sent controls
     with pytest.raises(SampleError):
-        core.update(1, "quest2ros", [HandUpdate("right", linear=(0.0, math.nan, 0.0))])
+        core.update(1, "quest2ros", [HandUpdate("right", linear=(0.0, math.nan, 0.0))], 0)
     with pytest.raises(SampleError):
-        core.update(1, "quest2ros", [HandUpdate("right", orientation=(0.0, 0.0, 0.0, 0.0))])
+        core.update(1, "quest2ros", [HandUpdate("right", orientation=(0.0, 0.0, 0.0, 0.0))], 0)
     # haptics only to owners: client 3 (not an owner) gets one zero, then nothing
     for cid in (1, 2, 3):
         core.add_sink(cid, RIGHT, 0)
@@ -246,11 +246,11 @@ def test_updates_and_payloads():
 def test_nothing_is_published_for_a_hand_until_its_buttons_have_arrived():
     # An app that (re)connects sends velocities and buttons as separate messages. Published before the
     # buttons, its state would show a held deadman as released: the commander's arming release.
-    core = make_core(QuestBridgeConfig(require_haptics_alive=False))
+    core = make_core(QuestBridgeConfig(require_haptics_alive=False, claim_after_ms=0.0))
     core.add_client(1, "app")
-    assert core.update(1, QUEST2ROS, [HandUpdate("right", linear=(0.03, 0.0, 0.0))]) == []
+    assert core.update(1, QUEST2ROS, [HandUpdate("right", linear=(0.03, 0.0, 0.0))], 0) == []
     out = core.update(1, QUEST2ROS, [HandUpdate("right", button_a=True, button_b=False, index_trigger=0.0,
-                                                grip_trigger=0.0, thumbstick=(0.0, 0.0))])
+                                                grip_trigger=0.0, thumbstick=(0.0, 0.0))], 10 * MS)
     assert out and out[0]["button_a"] is True and out[0]["linear_mps"] != (0.0, 0.0, 0.0)
-    assert core.update(1, QUEST2ROS, [HandUpdate("right", linear=(0.0, 0.0, 0.0))])[0]["button_a"] is True
-    assert core.update(1, QUEST2ROS, [HandUpdate("left", linear=(0.03, 0.0, 0.0))]) == []  # that hand: not yet
+    assert core.update(1, QUEST2ROS, [HandUpdate("right", linear=(0.0, 0.0, 0.0))], 20 * MS)[0]["button_a"] is True
+    assert core.update(1, QUEST2ROS, [HandUpdate("left", linear=(0.03, 0.0, 0.0))], 30 * MS) == []  # not yet

@@ -23,6 +23,10 @@ SAMPLES: list[m.Message] = [
              latency_ms={"x_p50": 1.2}, flags=["left:stale"]),
     m.SimContact(header=H, sensor_id="left", depth_m=0.001, radius_m=0.01, shift_m=(0.001, 0.0)),
     m.ControllerState(header=H, hand="right", linear_mps=(0.1, 0, 0), button_a=True, index_trigger=0.8),
+    m.BridgeRequest(header=H, action="pair", address="192.168.1.37"),
+    m.BridgeStatus(header=H, message="paired", paired=["192.168.1.37"], allow=["127.0.0.0/8"],
+                   connections=[m.BridgeConnection(connection=3, peer="127.0.0.1:5000", app="quest2ros", owner=True)],
+                   pending=[m.PairingRequest(address="10.0.0.9", attempts=2, first_seen_s_ago=3.0, last_seen_s_ago=1.0)]),
     m.OperatorCommand(header=H, linear_mps=(0.01, 0, 0), deadman=True, gripper="close", gripper_speed_mps=0.005),
     m.GraspTighten(header=H, delta_m=0.001, grasp_id=2, slip_count=1),
     m.EStop(header=H, engage=True, reason="test"),
@@ -32,6 +36,7 @@ SAMPLES: list[m.Message] = [
     m.AutonomyState(header=H, enabled=True, state="monitoring", slip_count=1, zeta=0.02, p_bar={"left": 0.001}),
     m.SlipEvent(header=H, sensor_id="left", p_bar=0.05, zeta=0.01, slip_count=1),
     m.ObjectState(header=H, object_id="grape", position_m=(0.5, 0.1, 0.02), held=True, grip_force_n=2.0),
+    m.VariationImage(header=H, sensor_id="left", height=2, width=3, p=0.5, data=bytes([0, 255, 0, 255, 255, 0])),
 ]
 
 

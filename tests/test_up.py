@@ -2,6 +2,7 @@
 --set passed to its owner, supervision (restart with back-off) that never restarts into motion."""
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import subprocess
@@ -20,20 +21,22 @@ from t2h.services.runtime.service import open_session
 from .util import LOADED_WATCHDOG_MS, ROOT, Collector, commander_has_stream, free_port, wait_until
 
 SERVICES = {"sensor", "haptics", "autonomy", "commander", "quest_bridge", "world"}
+#: The operator's console runs too where its extra is installed.
+CONSOLE = importlib.util.find_spec("aiohttp") is not None
 
 
 class Up:
     """``t2h up --sim`` as a child process on free loopback ports; its output in a file."""
 
     def __init__(self, tmp_path, *extra: str, zport: int | None = None, qport: int | None = None, tag: str = "up"):
-        self.zport, self.qport = zport or free_port(), qport or free_port()
+        self.zport, self.qport, self.cport = zport or free_port(), qport or free_port(), free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.zport}"
         self.out_path = tmp_path / f"{tag}.out"
         self.logs = tmp_path / f"{tag}_logs"
         self._log = open(self.out_path, "w")
         self.p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--router", self.endpoint,
                                    "--quest-host", "127.0.0.1", "--quest-port", str(self.qport),
-                                   "--logs", str(self.logs), *extra],
+                                   "--console-port", str(self.cport), "--logs", str(self.logs), *extra],
                                   cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, text=True)
 
     def out(self) -> str:
@@ -91,7 +94,7 @@ def test_up_sim_starts_everything_and_stops_on_sigint_then_starts_again(tmp_path
         out = up.wait_up()
         # a live line while starting, then "up" once every service's liveliness token was seen
         assert "starting: " in out.split("T2H is up")[0], out
-        assert "T2H is up: 6 services alive after " in out and f"127.0.0.1:{up.qport}" in out
+        assert f"T2H is up: {6 + CONSOLE} services alive after " in out and f"127.0.0.1:{up.qport}" in out
         session = open_session(ZenohConfig(mode="client", connect=[up.endpoint]))
         services: set[str] = set()
         health = Collector(session, keys.health_all("panda"), Health, keep=1,
@@ -100,9 +103,11 @@ def test_up_sim_starts_everything_and_stops_on_sigint_then_starts_again(tmp_path
         robot = Collector(session, keys.robot_state("panda"), RobotState)
         cols = [health, feedback, robot]
         wait_until(lambda: SERVICES | {"up"} <= services, timeout=40, what=f"health from {SERVICES} and up (got {services})")
-        # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
+        # haptics calibrated itself on start, so feedback is live (f ~ 0: the gripper is open). Not exactly 0:
+        # eta is the mean of the per-frame noise maxima, so one noise pixel can pass it in two consecutive
+        # frames (1 px of 76,800 gives f = 0.0019).
         wait_until(lambda: (m := feedback.last()) and m.state == "active", timeout=30, what="calibrated feedback")
-        assert feedback.last().amplitude < 0.05  # nothing touches (a few noise pixels may pass eta)
+        assert feedback.last().amplitude < 0.05
         wait_until(lambda: (m := robot.last()) and m.backend == "kinematic", what="kinematic robot state")
         # the grasp scene: the gripper starts open around the plum, a few mm wider than it
         from t2h.services.sim import objects
@@ -114,11 +119,20 @@ def test_up_sim_starts_everything_and_stops_on_sigint_then_starts_again(tmp_path
         from .quest_client import QuestClient
         with QuestClient("127.0.0.1", up.qport) as app:
             app.start_stream(72.0)
+            # Triggers released first (the mapping requires it at start): press only once the
+            # commander shows it receives the app's stream (the bridge gives the app the
+            # controls after 0.5 s of streaming), which so far is all released.
             commander_has_stream(robot)
             app.set_inputs("right", index=1.0)
             t_close = time.monotonic()
-            wait_until(lambda: [h for h in app.haptics("right") if h.amplitude > 0.2], timeout=30,
-                       what="vibration on the right controller")
+
+            def felt():
+                if robot.last().mode == "watchdog":  # a loaded machine tripped it: held controls count again
+                    app.set_inputs("right", index=0.0)  # only after a release, as for a person
+                    time.sleep(0.15)
+                    app.set_inputs("right", index=1.0)
+                return [h for h in app.haptics("right") if h.amplitude > 0.2]
+            wait_until(felt, timeout=30, what="vibration on the right controller")
             felt_after = time.monotonic() - t_close
             app.set_inputs("right", index=0.0)
             app.stop_stream()
@@ -146,7 +160,7 @@ def test_set_goes_to_the_service_that_owns_the_key():
     args = build_parser().parse_args(["--sim", "--set", "haptics.alpha=500", "--set", "log_level=debug",
                                       "--set", "sensor.default.fps=30", "--set", "commander.safety.watchdog_timeout_ms=200"])
     children = dict(plan(args, "tcp/127.0.0.1:7447"))
-    assert set(children) == {"router"} | SERVICES
+    assert set(children) == {"router"} | SERVICES | ({"console"} if CONSOLE else set())
     for name, argv in children.items():
         sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
         assert ("haptics.alpha=500" in sets) == (name == "haptics"), (name, sets)

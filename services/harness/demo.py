@@ -378,6 +378,8 @@ def run_pa_demo(out: Path, seed: int = 0, speed: float = DEMO_SPEED, obj: str = 
     stage(t0, "starting the Zenoh router, the sensor service (two simulated DIGITs) and the haptics service")
     with Experiment(cfg, progress) as exp:
         progress.rec = exp.rec
+        if speed <= 1.0:  # the session as MCAP (docs/recording.md); a faster clock would outrun the recorder
+            exp.group.start("record", ["record", str(out / "session.mcap"), "--set", "record.overwrite=true"])
         stage(t0, "tactile feedback from both sensors is live")
         # Arrival on the experiment's simulated clock, which stamps the frames.
         cols = [Collector(exp.session, keys.haptic_feedback(ROBOT), HapticFeedback, keep=1, on_message=on_feedback,

@@ -20,6 +20,9 @@ a back-off (1 s, 2 s, 4 s ... 30 s), shown in the status line and in the health 
 restarts into motion: a restarted commander, or a commander whose bridge restarted, waits for the
 deadman to be released and pressed again.
 
+The operator's console (``t2h console``, a web page on 127.0.0.1:8090) starts with them and its
+address is printed (``--console-port 0``: none).
+
 Without ``--sim`` it starts the same set with the drivers of ``--config`` (a real DIGIT, franky):
 the same processes, your hardware.
 """
@@ -38,7 +41,7 @@ from pathlib import Path
 from t2h.services.runtime.launcher import ProcessGroup, RestartPolicy, port_in_use
 
 #: The services ``t2h up`` starts (besides the router), by settings section, in start order.
-SERVICES = ("sensor", "haptics", "autonomy", "commander", "world", "quest_bridge")
+SERVICES = ("sensor", "haptics", "autonomy", "commander", "world", "quest_bridge", "console")
 #: What ``t2h up`` calls itself on the health and liveliness keys.
 UP_NAME = "up"
 
@@ -104,7 +107,8 @@ def route_overrides(overrides: list[str], started: list[str]) -> dict[str, list[
 def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]:
     """(name, t2h argv) per child, in start order. PlanError before anything starts."""
     started = ["router"] + [s for s in SERVICES
-                            if not (s == "autonomy" and args.no_autonomy) and not (s == "world" and not args.sim)]
+                            if not (s == "autonomy" and args.no_autonomy) and not (s == "world" and not args.sim)
+                            and not (s == "console" and not console_enabled(args))]
     routed = route_overrides(args.overrides, started)
     common = ["--set", f"robot={args.robot}"] + (["--config", args.config] if args.config else [])
     extra: dict[str, list[str]] = {name: [] for name in started}
@@ -127,11 +131,20 @@ def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]
             "--set", f"commander.kinematic.start_orientation_xyzw={json.dumps(list(start.orientation_xyzw))}",
             "--set", f"commander.kinematic.gripper_start_width_m={start.width_m:.4f}",
         ]
+    if "console" in started:
+        extra["console"] += ["--set", f"console.port={args.console_port}"]
     children = []
     for name in started:
         own = [a for item in routed[name] + routed["*"] for a in ("--set", item)]
         children.append((name, [name.replace("_", "-"), *common, *extra[name], *own]))
     return children
+
+
+def console_enabled(args: argparse.Namespace) -> bool:
+    """The operator's console runs when asked for (a port) and installed (the console extra)."""
+    import importlib.util
+
+    return bool(args.console_port) and importlib.util.find_spec("aiohttp") is not None
 
 
 def check_settings(children: list[tuple[str, list[str]]]) -> None:
@@ -162,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="endpoint of the Zenoh router to start (use tcp/0.0.0.0:7447 to let other machines in)")
     p.add_argument("--quest-host", default="0.0.0.0", help="address the Quest bridge listens on")
     p.add_argument("--quest-port", type=int, default=10000, help="port the Quest bridge listens on")
+    p.add_argument("--console-port", type=int, default=8090,
+                   help="port of the operator's console page on 127.0.0.1 (0 = no console)")
     p.add_argument("--no-autonomy", action="store_true", help="do not start the slip-prevention autonomy")
     p.add_argument("--logs", default="out/up/logs", help="folder for the services' logs")
     p.add_argument("--duration", type=float, default=0.0, help="stop by itself after this many seconds (0 = never)")
@@ -318,11 +333,14 @@ def main(argv: list[str] | None = None) -> int:
     except PlanError as exc:
         print(f"t2h up: {exc}", file=sys.stderr)
         return 2
-    for what, (h, port) in (("the router", (host, int(port_txt))), ("the Quest bridge", (args.quest_host, args.quest_port))):
+    ports = [("the router", host, int(port_txt), "--router"), ("the Quest bridge", args.quest_host, args.quest_port,
+                                                                  "--quest-port")]
+    if console_enabled(args):
+        ports.append(("the console", "127.0.0.1", args.console_port, "--console-port"))
+    for what, h, port, option in ports:
         if port_in_use(h, port):  # a clear error instead of a child that dies on a busy port
             print(f"t2h up: cannot start {what}: something already listens on {h}:{port} "
-                  f"(another t2h up or router? stop it, or use {'--router' if what == 'the router' else '--quest-port'})",
-                  file=sys.stderr)
+                  f"(another t2h up? stop it, or use {option})", file=sys.stderr)
             return 2
     client_endpoint = args.router.replace("0.0.0.0", "127.0.0.1")
     t0 = time.monotonic()
@@ -388,9 +406,15 @@ def main(argv: list[str] | None = None) -> int:
                 line.say(f"T2H is up: {len(wanted)} services alive after {now:.1f} s "
                          f"({'simulated' if args.sim else 'configured'} hardware, logs in {args.logs}).\n"
                          f"  Quest2ROS app: set the ROS IP / port to one of {addrs}  (same Wi-Fi as this machine)\n"
+                         f"  A headset not on loopback is refused until paired: `t2h quest-bridge pair` lists it, "
+                         f"`t2h quest-bridge pair ADDRESS` confirms it\n"
                          f"  Hold A and move the controller to drive the arm; back trigger closes the gripper, side "
                          f"trigger\n  opens it; B recalibrates the sensors (nothing touching them). Ctrl-C stops "
                          f"everything.", stream=sys.stdout)
+                if args.console_port:
+                    line.say(f"  Operator console: http://127.0.0.1:{args.console_port}/  (a browser on this machine)"
+                             if console_enabled(args) else
+                             "  Operator console: not installed (pip install 't2h[console]')", stream=sys.stdout)
             line.show(status.line() + restarts_text(group))
             if args.duration and now >= args.duration:
                 break

@@ -27,7 +27,7 @@ from t2h.schemas import keys
 from t2h.schemas.codec import DecodeError, Message, decode
 from t2h.schemas.messages import Header, Health
 
-from .clock import Clock, Ticker
+from .clock import Clock, CycleMeter, Ticker
 from .config import ServiceSettings, ZenohConfig, dump
 from .stats import Counters, LatencyWindow
 
@@ -38,19 +38,47 @@ M = TypeVar("M", bound=Message)
 log = logging.getLogger("t2h")
 
 
+#: A password file longer than this is not a password file (bounded read).
+MAX_PASSWORD_BYTES = 1024
+
+
+def read_password(path: str) -> str:
+    """The password in ``path`` (one line; surrounding whitespace dropped). Raises ValueError."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_PASSWORD_BYTES + 1)
+    except OSError as exc:
+        raise ValueError(f"cannot read the password file {path}: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8").strip() if len(raw) <= MAX_PASSWORD_BYTES else ""
+    except UnicodeDecodeError:
+        text = ""
+    if not text or "\n" in text:
+        raise ValueError(f"password file {path}: expected one non-empty line of at most {MAX_PASSWORD_BYTES} bytes")
+    return text
+
+
+def apply_credentials(conf: zenoh.Config, user: str | None, password_file: str | None) -> None:
+    """User/password authentication towards the router (``transport/auth/usrpwd``)."""
+    if user is not None and password_file is not None:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(read_password(password_file)))
+
+
 def zenoh_config(zc: ZenohConfig) -> zenoh.Config:
-    """Translate our Zenoh settings into a ``zenoh.Config``."""
+    """Translate a service's Zenoh settings into a ``zenoh.Config``: always a client of a router."""
     conf = zenoh.Config.from_file(zc.config_file) if zc.config_file else zenoh.Config()
-    conf.insert_json5("mode", json.dumps(zc.mode))
+    # Set after the file, so that no file can make a service a peer or a listener (whose direct
+    # links would bypass the router's access control).
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("listen/endpoints", "[]")
     if zc.connect:
         conf.insert_json5("connect/endpoints", json.dumps(zc.connect))
-    if zc.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(zc.listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast))
-    if zc.mode == "client":
-        # Wait for the router instead of failing: services may start before it.
-        conf.insert_json5("connect/timeout_ms", "-1")
-        conf.insert_json5("connect/exit_on_failure", "false")
+    # Wait for the router instead of failing: services may start before it.
+    conf.insert_json5("connect/timeout_ms", "-1")
+    conf.insert_json5("connect/exit_on_failure", "false")
+    apply_credentials(conf, zc.user, zc.password_file)
     for path, value in zc.options.items():
         conf.insert_json5(path, value)
     return conf
@@ -188,6 +216,7 @@ class Service:
         self._inputs: list[Input] = []
         self._outputs: list[Output] = []
         self._tickers: list[Ticker] = []
+        self._cycle = CycleMeter(self.clock)  # passes of a loop driven by wait()
         self._decls: list[Any] = []
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -263,12 +292,16 @@ class Service:
         """Set when the service stops: for the worker threads a service runs beside its loop."""
         return self._stop
 
-    def wait(self, sim_s: float) -> bool:
-        """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping."""
+    def wait(self, sim_s: float, budget_s: float | None = None) -> bool:
+        """Wait until an input arrives, ``sim_s`` simulated seconds pass, or stop; True if stopping.
+        The pass since the previous wait is measured for health: a pass longer than ``budget_s``
+        (default ``sim_s``, the loop's wake period) is an overrun."""
+        self._cycle.end(sim_s if budget_s is None else budget_s)
         if self._stop.is_set():
             return True
         self._wake.wait(self.clock.to_wall(sim_s))
         self._wake.clear()
+        self._cycle.begin()
         return self._stop.is_set()
 
     # ---- lifecycle -------------------------------------------------------------------------
@@ -345,6 +378,9 @@ class Service:
         if self._tickers:
             counters["loop_overruns"] = counters.get("loop_overruns", 0) + sum(t.overruns for t in self._tickers)
             lat["loop_worst_late_ms"] = round(max(t.worst_late_s for t in self._tickers) * 1000.0, 3)
+        if self._cycle.cycles:
+            counters["loop_overruns"] = counters.get("loop_overruns", 0) + self._cycle.overruns
+            lat["loop_worst_cycle_ms"] = round(self._cycle.worst_s * 1000.0, 3)
         for name, win in self.latency.items():
             for stat, v in win.summary().items():
                 lat[f"{name}_{stat}"] = v
