@@ -61,6 +61,38 @@ def test_aggregation_gives_mean_and_sample_std_and_the_papers_numbers():
     text = format_table(rows)
     assert "SIMULATION" in text and "NOT the paper's measurements" in text
     assert "21.0 ± 1.4 (2/3)" in text and "27.7 ± 4.3" in text
+    assert max(len(line) for line in text.splitlines()) <= 100, text
+    assert "N.A." not in text
+
+
+def test_table_fits_100_columns_and_a_single_run_has_no_spread():
+    specs = build_protocol(["grape", "plum"])
+    results = [RunResult(s, success=True, duration_s=30.0 + s.index, min_opening_m=0.016, slips=1 if s.pa else 0,
+                         operator={"result": "placed"}) for s in specs if s.repeat == 0]
+    text = format_table(aggregate(results))
+    lines = text.splitlines()
+    assert max(len(line) for line in lines) <= 100, text
+    grape = next(line for line in lines if line.startswith("Grape (sim)"))
+    assert "±" not in grape and "30.0" in grape  # one run per cell: its value, no "± 0.00"
+    assert "Experienced user" in text and "Non-experienced users" in text
+    assert "N.A." not in text
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--runs", "0"], "argument --runs: must be >= 1"),
+    (["--runs", "two"], "argument --runs: expected an integer"),
+    (["--speed", "0"], "argument --speed: must be > 0"),
+    (["--fps", "-5"], "argument --fps: must be > 0"),
+    (["--variation", "3"], "argument --variation: must be >= 0 and <= 0.5"),
+    (["--max-run-s", "0"], "argument --max-run-s: must be > 0"),
+    (["--objects", "grape,pear"], "--objects: unknown pear"),
+    (["--objects", ","], "--objects: name at least one"),
+])
+def test_bad_arguments_are_errors(args, says):
+    r = subprocess.run([sys.executable, "-m", "t2h", "experiment", *args], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and r.stdout == ""
 
 
 class FakeSession:
@@ -69,7 +101,7 @@ class FakeSession:
     class Sample:
         def __init__(self, key: str, payload: bytes):
             self.key_expr = key
-            self.payload = type("P", (), {"to_bytes": lambda _self: payload})()
+            self.payload = type("P", (), {"to_bytes": lambda _self: payload, "__len__": lambda _self: len(payload)})()
 
     def __init__(self):
         self.subs: dict[str, object] = {}
@@ -132,6 +164,35 @@ def test_recorder_measures_on_message_stamps():
     rec.close()
 
 
+def test_recorder_keeps_the_runs_time_series_and_counts_stale_feedback_while_held():
+    from t2h.schemas.messages import GraspTighten
+
+    s = FakeSession()
+    rec = Recorder(s)
+    ctl, robot, obj = keys.controller_state(ROBOT, "right"), keys.robot_state(ROBOT), keys.sim_object(ROBOT)
+    fb, tighten = keys.haptic_feedback(ROBOT), keys.grasp_tighten(ROBOT)
+    rec.reset(keep_trace=True)
+    rec.start()
+    s.put(ctl, ControllerState(header=h(0, 10.0), hand="right", app="t"))
+    s.put(fb, HapticFeedback(header=h(0, 10.1), amplitude=0.0, stale_sensors=["left"]))  # not held yet: not counted
+    s.put(fb, HapticFeedback(header=h(1, 10.2), amplitude=0.0))
+    s.put(robot, RobotState(header=h(0, 10.5), backend="kinematic", position_m=(0.4, 0.0, 0.1), gripper_width_m=0.018))
+    s.put(obj, ObjectState(header=h(0, 10.6), object_id="grape", position_m=(0.4, 0.0, 0.1), held=True,
+                           grip_force_n=1.1, slip_m=0.002))
+    s.put(tighten, GraspTighten(header=h(0, 10.7), delta_m=0.001, grasp_id=1, slip_count=1))
+    for i, stale in enumerate((["left"], ["left"], [], ["right"])):  # two stale periods while held
+        s.put(fb, HapticFeedback(header=h(2 + i, 11.0 + i * 0.1), amplitude=0.5, stale_sensors=stale))
+    rec.stop()
+    res = RunResult(build_protocol(["grape"], quick=True)[0])
+    rec.measure(res)
+    assert res.stale_feedback == 2 and res.tightens == 1
+    tr = rec.feedback_trace("grape")
+    assert tr["width_t_s"] == [pytest.approx(0.5)] and tr["width_m"] == [0.018]
+    assert tr["grip_force_n"] == [1.1] and tr["slide_m"] == [0.002] and tr["held"] == [True]
+    assert tr["tightens_s"] == [pytest.approx(0.7)]
+    rec.close()
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(240)
 def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
@@ -144,8 +205,8 @@ def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
     assert "[  4/4]" in r.stderr  # progress, one line per finished run
 
     lines = (out / "table.csv").read_text().splitlines()
-    assert lines[0].startswith("# ") and "SIMULATION" in lines[0]
-    rows = list(csv.DictReader(lines[1:]))
+    assert lines[0].startswith("object,group,pa,")  # a plain CSV: the header first (the note is in the JSON)
+    rows = list(csv.DictReader(lines))
     assert {(x["object"], x["group"], x["pa"]) for x in rows} == {
         ("grape", "experienced", "False"), ("grape", "experienced", "True"),
         ("plum", "experienced", "False"), ("plum", "experienced", "True")}
@@ -154,6 +215,8 @@ def test_short_experiment_runs_as_processes_and_writes_table_i(tmp_path):
 
     table = json.loads((out / "table.json").read_text())
     assert "NOT the paper's measurements" in table["note"]
+    assert "NOT the paper's measurements" in (out / "table.txt").read_text()
+    assert max(len(line) for line in r.stdout.splitlines()) <= 100 or "table: " in r.stdout
     assert table["meta"]["runs"] == 4
 
     runs = json.loads((out / "runs.json").read_text())["runs"]
