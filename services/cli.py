@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "haptics": ("t2h.services.haptics.service", "T2H haptics service: Algorithms 1-2, calibration"),
     "autonomy": ("t2h.services.autonomy.service", "slip-prevention partial autonomy (Algorithm 3)"),
     "quest-bridge": ("t2h.services.command.quest_bridge.service", "Quest app bridge (ROS-TCP-Endpoint v0.7.0, no ROS)"),
+    "quest-webxr": ("t2h.services.command.quest_bridge.webxr_cmd",
+                    "the Quest bridge with its WebXR page (HTTPS): the controller in the headset's browser"),
     "commander": ("t2h.services.command.commander.service", "robot commander: mapping, arbitration, safety, backends"),
     "script-operator": ("t2h.services.command.script_operator.service",
                         "plays a script (a timeline of controller states) as the operator"),

@@ -174,6 +174,8 @@ def test_the_wheel_installs_only_t2h(tmp_path):
     assert {t for t in tops if not t.endswith(".dist-info")} == {"t2h"}, sorted(tops)
     assert any(n.startswith("t2h/services/haptics/") for n in names)
     assert {f"t2h/services/console/static/{f}" for f in ("index.html", "app.js", "style.css")} <= set(names)
+    assert {f"t2h/services/command/quest_bridge/static/{f}" for f in ("index.html", "webxr.js", "webxr.css")} \
+        <= set(names)
     assert any(n.startswith("t2h/schemas/") for n in names) and any(n.startswith("t2h/bench/") for n in names)
     assert not any(n.startswith(("t2h/tests/", "tests/")) for n in names)
     meta = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()

@@ -5,7 +5,8 @@ ROS-TCP endpoint: the stock Quest2ROS app (``q2r_<hand>_hand_*`` topics) and the
 (``ovr_*`` and ``haptic_feedback``). :func:`route` names a topic's meaning, :func:`updates_from`
 turns one app message into the core's :class:`~.logic.HandUpdate` s, :func:`haptic_payload` encodes
 one vibration command for the app that asked for it, and :func:`make_core` builds the
-transport-independent core (:mod:`.logic`) from the settings, with each app's axis map.
+transport-independent core (:mod:`.logic`) from the settings, with each app's axis map (and the
+WebXR page's, app ``webxr``: :mod:`.webxr`).
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import Literal
 from . import ros1
 from .config import QuestBridgeConfig
 from .logic import BridgeCore, HandUpdate, HapticSend
+from .webxr import WEBXR_APP
 
 QUEST2ROS = "quest2ros"
 PAPER_APP = "paper_app"
@@ -90,7 +92,8 @@ def haptic_payload(send: HapticSend) -> bytes:
 def make_core(cfg: QuestBridgeConfig) -> BridgeCore:
     """The bridge core for these settings: each app's axis map, ownership, the haptic schedule."""
     return BridgeCore(
-        axis_maps={QUEST2ROS: cfg.q2r_axis_map.axis_map(), PAPER_APP: cfg.axis_map.axis_map()},
+        axis_maps={QUEST2ROS: cfg.q2r_axis_map.axis_map(), PAPER_APP: cfg.axis_map.axis_map(),
+                   WEBXR_APP: cfg.webxr.axis_map.axis_map()},
         default_axis_map=cfg.axis_map.axis_map(), ownership=cfg.ownership, haptic_hand=cfg.hand,
         haptics_to=cfg.haptics_to, refresh_period_ms=cfg.refresh_period_ms,
         feedback_max_age_ms=cfg.feedback_max_age_ms, require_haptics_alive=cfg.require_haptics_alive,

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from t2h.services.runtime.config import Frozen, ServiceSettings
 
 from .access import parse_network
 from .logic import AUTHORS_ANGULAR, AUTHORS_LINEAR, AxisMap, parse_axes
+from .webxr import WEBXR_ANGULAR, WEBXR_LINEAR
 
 #: The refresh is scheduled this fraction of ``haptic_refresh_ms`` after the last send, so that
 #: scheduling and network jitter never stretch a gap past the configured bound (500 ms -> every 400 ms).
@@ -29,6 +30,56 @@ class AxisMapConfig(Frozen):
 
     def axis_map(self) -> AxisMap:
         return AxisMap(tuple(self.linear), tuple(self.angular))
+
+
+class WebXRAxisMapConfig(AxisMapConfig):
+    linear: tuple[str, str, str] = Field(
+        WEBXR_LINEAR, description="robot (x, y, z) velocity from the WebXR reference space's axes (right-handed, "
+                                  "y up, -z ahead): the same motion as the authors' Unity map")
+    angular: tuple[str, str, str] = Field(WEBXR_ANGULAR, description="robot angular (x, y, z) from WebXR's")
+
+
+class WebXRConfig(Frozen):
+    """Table ``[quest_bridge.webxr]``: the headset's browser as a second front end of the same bridge."""
+
+    enabled: bool = Field(False, description="serve the WebXR page over HTTPS (`t2h quest-webxr` turns it on)")
+    host: str = Field("", max_length=253, description="address the page is served on; '' = quest_bridge.host "
+                                                      "(who may connect: the same allow_loopback, allow, pairing)")
+    port: int = Field(8443, ge=0, le=65535, description="HTTPS port of the page (0 = any free port, printed)")
+    certificate: str = Field("auto", min_length=1, description="TLS certificate (PEM): 'auto' = $XDG_STATE_HOME/t2h/"
+                                                 "quest-webxr-<robot>-<instance>.crt, created self-signed on first "
+                                                 "run; else a path (created there if missing)")
+    key: str = Field("", description="its private key (PEM); '' = the certificate's path with .key")
+    allowed_hosts: list[str] = Field(default_factory=list,
+                                     description="host names the page may be opened under besides IP literals and "
+                                                 "localhost, e.g. [\"lab-pc.local\"] (DNS-rebinding guard)")
+    axis_map: WebXRAxisMapConfig = Field(default_factory=WebXRAxisMapConfig,
+                                         description="WebXR reference space -> robot frame")
+    pulse_renew_ms: float = Field(100.0, ge=20, le=1000,
+                                  description="a vibrating controller gets a new pulse at least this often [ms]")
+    pulse_ms: float = Field(200.0, ge=20, le=2000, description="length of each pulse: a controller whose bridge "
+                                                               "or page is gone stops within this [ms]")
+    max_pages: int = Field(4, ge=1, le=64, description="pages connected at once (the one least like a "
+                                                       "working controller gives its place to a newcomer)")
+    max_message_bytes: int = Field(4096, ge=512, le=65536, description="largest message a page may send [bytes]")
+    max_frames_per_s: float = Field(200.0, gt=0, le=1000,
+                                    description="controller frames per page, sustained (the headset: 72-120) [1/s]")
+    frame_burst: int = Field(40, ge=1, le=1000, description="frames a page may send at once above that rate")
+    max_frame_gap_ms: float = Field(100.0, gt=0, le=1000,
+                                    description="finite differences span at most this between two poses [ms]")
+
+    @field_validator("allowed_hosts")
+    @classmethod
+    def _hosts(cls, v: list[str]) -> list[str]:
+        if len(v) > 32 or any(not h or len(h) > 253 or any(c in h for c in ":/@ ") for h in v):
+            raise ValueError("allowed_hosts: at most 32 host names, without port or scheme")
+        return [h.lower() for h in v]
+
+    @model_validator(mode="after")
+    def _pulses(self) -> "WebXRConfig":
+        if self.pulse_ms < self.pulse_renew_ms:
+            raise ValueError("webxr.pulse_ms must be at least webxr.pulse_renew_ms, or the vibration has gaps")
+        return self
 
 
 class QuestBridgeConfig(Frozen):
@@ -73,6 +124,7 @@ class QuestBridgeConfig(Frozen):
     frame_timeout_ms: float = Field(2000.0, gt=0, description="a frame must complete within this, else close [ms]")
     idle_timeout_ms: float = Field(30000.0, ge=0, description="close a connection silent for this long; 0 = never [ms]")
     max_send_buffer_bytes: int = Field(262144, ge=1024, description="unsent bytes per app before it counts as stalled")
+    webxr: WebXRConfig = Field(default_factory=WebXRConfig, description="the WebXR page (headset browser)")
 
     @field_validator("allow")
     @classmethod

@@ -44,6 +44,7 @@ bridge service wires the events to Zenoh in its own loop. All timeouts are wall-
 from __future__ import annotations
 
 import collections
+import itertools
 import json
 import logging
 import selectors
@@ -272,8 +273,10 @@ class RosTcpServer:
     def __init__(self, cfg: ServerConfig, notify: Callable[[], None] | None = None,
                  now_ns: Callable[[], int] = time.time_ns,
                  decoder: Callable[[str], Any] = ros1.lookup, logger: logging.Logger | None = None,
-                 admit: Callable[[str], str | None] | None = None):
-        """``admit(host)``: None if a peer at that address may connect, else why not (default: all)."""
+                 admit: Callable[[str], str | None] | None = None, next_id: Callable[[], int] | None = None):
+        """``admit(host)``: None if a peer at that address may connect, else why not (default: all).
+        ``next_id()``: a new connection's id (default: 1, 2, ...; the bridge shares one counter with its
+        WebXR front end, so an id names one connection of either)."""
         self.cfg = cfg
         self._admit = admit or (lambda host: None)
         self._protected: frozenset[int] = frozenset()
@@ -292,7 +295,7 @@ class RosTcpServer:
         self._outq: collections.deque[tuple[int, bytes]] = collections.deque()
         self._conns: dict[int, _Conn] = {}
         self._lock = threading.Lock()  # guards _conns and the tables for snapshots from other threads
-        self._next_id = 1
+        self._new_id = next_id or itertools.count(1).__next__
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sel: selectors.BaseSelector | None = None
@@ -495,8 +498,7 @@ class RosTcpServer:
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)  # detect a headset gone off Wi-Fi
             except OSError:
                 pass
-            cid = self._next_id
-            self._next_id += 1
+            cid = self._new_id()
             c = _Conn(cid, sock, peer, FrameParser(self.cfg.max_destination_bytes, self.cfg.max_payload_bytes),
                       time.monotonic())
             with self._lock:

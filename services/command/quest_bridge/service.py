@@ -12,7 +12,14 @@ mode); this service *is* that endpoint (:mod:`.rostcp`), so both connect to it u
   command), and amplitude 0 when the feedback is older than ``feedback_max_age_ms`` or the haptics
   service's liveliness token is gone.
 
-Who may connect (loopback, ``allow``, paired addresses) is :mod:`.access`; the operator pairs a
+With ``webxr.enabled`` (``t2h quest-webxr``) the same process also serves the WebXR page over HTTPS
+(:mod:`.webxr_server`, :mod:`.webxr`, :mod:`.tls`): a page in the headset's browser is one more
+client of the same core, so the ownership rules, the controller-state messages and the haptic
+schedule are the ones of the apps; its vibration goes out as short pulses renewed while the
+feedback is fresh (:class:`~.webxr.PulsePlanner`), so it ends by itself when the bridge or the
+page is gone.
+
+Who may connect (loopback, ``allow``, paired addresses) is :mod:`.access`, for both front ends; the operator pairs a
 headset, hands over the controls or asks who is connected through the admin key
 (``t2h/<robot>/ctl/quest_bridge/admin``, :mod:`.admin` is the ``t2h quest-bridge pair | takeover |
 status`` client); paired addresses are kept in ``pairing_store`` across restarts.
@@ -25,8 +32,10 @@ drains the server's events, publishes on Zenoh and queues the haptic frames.
 from __future__ import annotations
 
 import collections
+import itertools
 import sys
 import time
+from importlib import resources
 
 import pydantic
 import zenoh
@@ -50,6 +59,10 @@ from .access import AccessPolicy, host_of, parse_address
 from .apps import ADVERTISED, haptic_payload, make_core, route, updates_from
 from .config import QuestBridgeConfig, QuestBridgeSettings
 from .logic import HANDS, HapticSend, HapticSink, SampleError
+from .webxr import WEBXR_APP, PageHands, PulsePlanner, control_state
+
+#: the WebXR page's files in the package (served from memory: no URL reaches the file system)
+WEBXR_STATIC = {"index.html": "text/html", "webxr.js": "text/javascript", "webxr.css": "text/css"}
 
 #: Wake at least this often (simulated seconds) whatever the core says: a bound, not the schedule.
 MAX_WAIT_S = 0.05
@@ -70,7 +83,7 @@ class QuestBridgeService(Service):
             keys.alive_service(self.robot, "haptics"), self._on_alive, history=True))
         self.lat = self.latency_window("arrival_to_publish")
         self.stats = {"states_out": 0, "haptic_out": 0, "bad_samples": 0, "ignored_topics": 0, "wrong_type": 0,
-                      "admin_requests": 0}
+                      "admin_requests": 0, "page_frames": 0, "pulses_out": 0}
         self._owners: tuple = ()
         self._last_bad_log = 0.0
         self._admin_seq = 0
@@ -78,6 +91,7 @@ class QuestBridgeService(Service):
         self.pairing_path = state_path(cfg.pairing_store, f"quest-pairings-{self.robot}-{self.instance}.json")
         self.policy = AccessPolicy(cfg.allow_loopback, cfg.allow, cfg.pairing, self._load_pairings())
         self.admin = self.requests(keys.bridge_admin(self.robot), BridgeRequest)
+        ids = itertools.count(1)  # one numbering for the apps' connections and the pages'
         self.server = rostcp.RosTcpServer(
             rostcp.ServerConfig(
                 host=cfg.host, port=cfg.port, max_connections=cfg.max_connections,
@@ -85,8 +99,36 @@ class QuestBridgeService(Service):
                 idle_timeout_s=self.clock.to_wall(cfg.idle_timeout_ms / 1e3),
                 max_send_buffer_bytes=cfg.max_send_buffer_bytes, advertised=ADVERTISED),
             notify=self._wake.set, now_ns=self.clock.now_ns, logger=self.log,
-            admit=lambda host: self.policy.check(host, self.sim_ns()))
+            admit=lambda host: self.policy.check(host, self.sim_ns()), next_id=ids.__next__)
         self.server.start()  # a busy port raises OSError with a plain message: exit code 2, no traceback
+        self.webxr = None
+        self.pages: dict[int, tuple[PageHands, PulsePlanner]] = {}
+        self._page_control: dict[int, str] = {}
+        if cfg.webxr.enabled:
+            self.webxr = self._start_webxr(cfg, ids.__next__)
+
+    def _start_webxr(self, cfg: QuestBridgeConfig, next_id):
+        try:
+            from .webxr_server import WebXRServer
+        except ModuleNotFoundError as exc:
+            raise RuntimeError(f"the WebXR page needs {exc.name}: pip install 't2h[webxr]'") from None
+        from .tls import load_or_create, server_context
+
+        w = cfg.webxr
+        cert = state_path(w.certificate, f"quest-webxr-{self.robot}-{self.instance}.crt")
+        key = state_path(w.key, "") if w.key else cert.with_suffix(".key")
+        files = load_or_create(cert, key, f"T2H quest bridge {self.robot}/{self.instance}")
+        if files.created:
+            self.log.warning("made a self-signed certificate for the WebXR page: %s (key %s)", files.cert, files.key)
+        root = resources.files(__package__) / "static"
+        static = {name: ((root / name).read_bytes(), ctype) for name, ctype in WEBXR_STATIC.items()}
+        server = WebXRServer(w, w.host or cfg.host, server_context(files), static,
+                             admit=lambda host: self.policy.check(host, self.sim_ns()), next_id=next_id,
+                             fingerprint=files.fingerprint, notify=self._wake.set, now_ns=self.clock.now_ns,
+                             logger=self.log)
+        server.start()  # on failure the service's teardown stops the ROS-TCP server
+        self.fingerprint = files.fingerprint
+        return server
 
     @property
     def port(self) -> int:
@@ -108,7 +150,11 @@ class QuestBridgeService(Service):
             # Wake when the core has something due (a refresh, feedback going stale, an owner timing
             # out), at least every 50 ms; self.wait() also measures each pass for health.
             now = self.sim_ns()
-            sim_wait = min(MAX_WAIT_S, (self.core.next_due_ns(now) - now) / 1e9)
+            due = self.core.next_due_ns(now)
+            for _, planner in self.pages.values():
+                if (d := planner.next_due_ns()) is not None:
+                    due = min(due, d)
+            sim_wait = min(MAX_WAIT_S, (due - now) / 1e9)
             if self.wait(max(sim_wait, 0.002), budget_s=MAX_WAIT_S):  # a pass is due within 50 ms at most
                 break
 
@@ -120,6 +166,9 @@ class QuestBridgeService(Service):
             sends += core.set_haptics_alive(key, put, self.sim_ns())
         for ev in self.server.events():
             sends += self.handle_event(ev)
+        if self.webxr is not None:
+            for ev in self.webxr.events():
+                sends += self.handle_page_event(ev)
         self.handle_admin()
         for rec in self.feedback.take():
             fb: HapticFeedback = rec.msg
@@ -127,9 +176,13 @@ class QuestBridgeService(Service):
         now = self.sim_ns()
         sends += core.poll(now)
         self.deliver(sends)
+        if self.webxr is not None:
+            self.renew_pulses(now)
         if core.owners != self._owners:
             self._owners = core.owners
             self.server.protect(self._owners)  # the controller keeps its slot whatever it sends
+            if self.webxr is not None:
+                self.webxr.protect(self._owners)
             if self._owners:
                 self.log.info("controls owned by %s", ", ".join(f"connection {o} {core.label(o)}"
                                                                   for o in self._owners))
@@ -147,6 +200,8 @@ class QuestBridgeService(Service):
         elif not core.feedback_fresh(now):
             flags.append("feedback:stale")
         self.flags = flags
+        if self.webxr is not None:
+            self.tell_pages(now)
 
     def handle_event(self, ev) -> list[HapticSend]:
         if isinstance(ev, rostcp.Data):
@@ -185,22 +240,75 @@ class QuestBridgeService(Service):
         if not isinstance(ev.msg, r.cls):
             self.stats["wrong_type"] += 1
             return
+        self.publish(ev.conn, r.app, updates_from(r, ev.msg), ev.stamp_ns, ev.recv_mono, repr(ev.topic))
+
+    def publish(self, conn: int, app: str, updates, stamp_ns: int, recv_mono: float, what: str) -> None:
+        """One sample of a client into the core; the controller's states out on Zenoh."""
         try:
-            states = self.core.update(ev.conn, r.app, updates_from(r, ev.msg), self.sim_ns(ev.recv_mono))
+            states = self.core.update(conn, app, updates, self.sim_ns(recv_mono))
             for f in states:
                 out = self.outs[f["hand"]]
-                out.put(ControllerState(header=out.header(ev.stamp_ns), **f))
+                out.put(ControllerState(header=out.header(stamp_ns), **f))
                 self.stats["states_out"] += 1
         except (SampleError, pydantic.ValidationError) as exc:
             self.stats["bad_samples"] += 1
             now = time.monotonic()
             if now - self._last_bad_log > 1.0:  # rate-limited
                 self._last_bad_log = now
-                self.log.warning("connection %d: bad sample on %r dropped: %s (%d so far)", ev.conn, ev.topic,
+                self.log.warning("connection %d: bad sample on %s dropped: %s (%d so far)", conn, what,
                                  str(exc).splitlines()[0], self.stats["bad_samples"])
             return
         if states:
-            self.lat.add((time.monotonic() - ev.recv_mono) * 1000.0)
+            self.lat.add((time.monotonic() - recv_mono) * 1000.0)
+
+    # ---- the WebXR page: one more client of the core ----------------------------------------------
+    def handle_page_event(self, ev) -> list[HapticSend]:
+        from .webxr_server import PageClosed, PageData, PageOpened
+
+        core, w = self.core, self.cfg.webxr
+        if isinstance(ev, PageData):
+            hands = self.pages.get(ev.conn)
+            if hands is not None:
+                self.publish(ev.conn, WEBXR_APP, hands[0].updates(ev.frame), ev.stamp_ns, ev.recv_mono, "the page")
+                self.stats["page_frames"] += 1
+            return []
+        if isinstance(ev, PageOpened):
+            now = self.sim_ns()
+            self._peers[ev.conn] = ev.peer
+            self.pages[ev.conn] = (PageHands(w.max_frame_gap_ms), PulsePlanner(w.pulse_renew_ms, w.pulse_ms))
+            core.add_client(ev.conn, ev.peer, now)
+            core.set_controller(ev.conn, WEBXR_APP)  # the page's own script: an app, not a controller yet
+            self.webxr.send(ev.conn, {"type": "hello", "connection": ev.conn, "peer": ev.peer[:80], "robot": self.robot,
+                                      "fingerprint": self.fingerprint, "pulse_ms": w.pulse_ms,
+                                      "pulse_renew_ms": w.pulse_renew_ms, "hand": self.cfg.hand,
+                                      "claim_after_ms": self.cfg.claim_after_ms})
+            sends = []
+            for hand in HANDS:
+                sends += core.add_sink(ev.conn, HapticSink(("webxr", hand), hand, WEBXR_APP), now)
+            return sends
+        if isinstance(ev, PageClosed):
+            self._peers.pop(ev.conn, None)
+            self.pages.pop(ev.conn, None)
+            self._page_control.pop(ev.conn, None)
+            core.remove_client(ev.conn, self.sim_ns())
+        return []
+
+    def send_pulses(self, conn: int, pulses) -> None:
+        for p in pulses:
+            self.stats["pulses_out"] += 1
+            self.webxr.send(conn, p.message(self.stats["pulses_out"]))
+
+    def renew_pulses(self, now: int) -> None:
+        for conn, (_, planner) in self.pages.items():
+            self.send_pulses(conn, planner.poll(now))
+
+    def tell_pages(self, now: int) -> None:
+        """Each page's share of the controls, sent when it changes."""
+        for conn in self.pages:
+            st = control_state(conn, self.core.owners, self.core.streaming(conn, now))
+            if self._page_control.get(conn) != st:
+                self._page_control[conn] = st
+                self.webxr.send(conn, {"type": "status", "control": st})
 
     # ---- the operator's admin requests (pairing, takeover, status) ------------------------------
     def _load_pairings(self) -> list[str]:
@@ -256,6 +364,9 @@ class QuestBridgeService(Service):
                 for info in self.server.connections():
                     if not self.policy.is_allowed(host_of(info.peer)):
                         self.server.close_connection(info.conn, "its address was unpaired")
+                for conn, peer in self.webxr.connections() if self.webxr is not None else ():
+                    if not self.policy.is_allowed(host_of(peer)):
+                        self.webxr.close_connection(conn, "its address was unpaired")
                 self.log.warning("headset %s: %s (asked by %s)", msg.address, text, who)
             return ok, text
         target = msg.connection or self._newest_streaming_from(msg.address, now)
@@ -286,8 +397,15 @@ class QuestBridgeService(Service):
                             pending=pending[:64], paired=self.policy.paired()[:256], allow=allow[:258])
 
     def deliver(self, sends: list[HapticSend]) -> None:
+        now = None
         for s in sends:
-            if self.server.send(s.client, s.sink.key, haptic_payload(s)):
+            if s.sink.kind == WEBXR_APP:
+                page = self.pages.get(s.client)
+                if page is not None:
+                    now = self.sim_ns() if now is None else now
+                    self.send_pulses(s.client, page[1].command(s.hand, s.amplitude, s.frequency, now))
+                    self.stats["haptic_out"] += 1
+            elif self.server.send(s.client, s.sink.key, haptic_payload(s)):
                 self.stats["haptic_out"] += 1
 
     def teardown(self) -> None:
@@ -296,6 +414,11 @@ class QuestBridgeService(Service):
             return
         if server.running:
             self.deliver(self.core.stop_all())  # stop the vibration now rather than 2 s later
+        webxr = getattr(self, "webxr", None)
+        if webxr is not None:
+            for conn, (_, planner) in self.pages.items():
+                self.send_pulses(conn, planner.stop_all())
+            webxr.stop(flush_timeout_s=0.5)
         server.stop(flush_timeout_s=0.5)
 
     def health_extra(self):
@@ -305,16 +428,22 @@ class QuestBridgeService(Service):
         c["apps"] = len(self.core.clients)
         c["pending_pairings"] = len(self.policy.pending(self.sim_ns()))
         c["tcp_slow_cycles"] = self.server.slow_cycles
+        if self.webxr is not None:
+            for k, v in self.webxr.counters.snapshot().items():
+                c[f"webxr_{k}"] = v
+            c["webxr_pages_open"] = len(self.pages)
+            for name in ("from_pose", "from_differences", "zeroed"):
+                c[f"webxr_velocity_{name}"] = sum(getattr(h, name) for h, _ in list(self.pages.values()))
         return c, {"tcp_worst_cycle_ms": round(self.server.worst_cycle_s * 1000.0, 3)}
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "t2h quest-bridge") -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("pair", "takeover", "status"):
         from .admin import main as admin_main
 
         return admin_main(argv[0], argv[1:])
-    return run_service("t2h quest-bridge",
+    return run_service(prog,
                        "Quest app bridge: a ROS-TCP-Endpoint v0.7.0 (ROS1) server for Quest2ROS and the paper's app, "
                        "controller state out on Zenoh, haptic feedback back to the controller "
                        "(`t2h quest-bridge pair [ADDRESS] | takeover CONNECTION|ADDRESS | status`: the operator's "
