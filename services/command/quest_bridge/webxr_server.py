@@ -17,7 +17,8 @@ WebSocket). Every request passes, in order:
 
 Bounds: ``max_pages`` sockets (at the limit, a newcomer takes the place of a page that sends no
 controller frames, never of the controller or of a streaming page; else 503), messages of at most
-``max_message_bytes`` (aiohttp closes the socket with 1009 beyond it), text only, a token bucket of
+``max_message_bytes`` (aiohttp closes the socket with 1009 beyond it; the page may see 1006 when the
+rest of the message was still in flight), text only, a token bucket of
 ``max_frames_per_s`` / ``frame_burst`` per page (frames over it are dropped and counted), 20 bad
 messages in a row close the socket (1008), at most 256 messages queued towards a page (a page that
 does not read is closed), at most 4096 frames waiting for the service loop (more are dropped).
@@ -82,7 +83,8 @@ PageEvent = PageOpened | PageClosed | PageData
 
 
 class _Page:
-    __slots__ = ("conn", "ws", "peer", "bucket", "queue", "bad", "connected_ns", "last_frame_ns", "sender")
+    __slots__ = ("conn", "ws", "peer", "bucket", "queue", "bad", "connected_ns", "last_frame_ns", "sender",
+                 "close_reason")
 
     def __init__(self, conn: int, ws: web.WebSocketResponse, peer: str, bucket: TokenBucket, now_ns: int):
         self.conn, self.ws, self.peer, self.bucket = conn, ws, peer, bucket
@@ -91,6 +93,7 @@ class _Page:
         self.connected_ns = now_ns
         self.last_frame_ns: int | None = None
         self.sender: asyncio.Task | None = None
+        self.close_reason = ""  # why the bridge closes it, when it does
 
 
 class WebXRServer:
@@ -114,7 +117,7 @@ class WebXRServer:
         self.log = logger or _log
         self.counters = Counters("pages", "refused_address", "refused_host", "refused_origin", "refused_full",
                                  "evicted", "frames_in", "bad_messages", "rate_limited", "dropped_in", "messages_out",
-                                 "send_overflow", "closed_bad", "binary")
+                                 "send_overflow", "closed_bad", "binary", "too_big", "ws_errors")
         self._events: collections.deque[PageEvent] = collections.deque()
         self._pages: dict[int, _Page] = {}
         self._lock = threading.Lock()
@@ -270,6 +273,7 @@ class WebXRServer:
     def _close_soon(self, conn: int, code: int, reason: str) -> None:
         p = self._pages.get(conn)
         if p is not None and not p.ws.closed:
+            p.close_reason = p.close_reason or reason
             asyncio.get_running_loop().create_task(p.ws.close(code=code, message=reason.encode()[:120]))
 
     async def _guard(self, request: web.Request, handler):
@@ -371,7 +375,14 @@ class WebXRServer:
                     reason = "sent a binary message"
                     await ws.close(code=1003, message=b"text messages only")
                     break
-            if ws.close_code not in (None, 1000, 1001) and reason == "closed by the page":
+                elif msg.type == WSMsgType.ERROR:  # aiohttp has closed it (1009: over max_message_bytes)
+                    code = getattr(msg.data, "code", None)
+                    self.counters.inc("too_big" if code == 1009 else "ws_errors")
+                    reason = f"closed by the bridge (code {code}): {msg.data}"
+                    break
+            if p.close_reason:
+                reason = p.close_reason
+            elif ws.close_code not in (None, 1000, 1001) and reason == "closed by the page":
                 reason = f"closed (code {ws.close_code})"
         finally:
             p.sender.cancel()
