@@ -47,7 +47,7 @@ def test_up_sim_starts_the_console_and_prints_its_address(tmp_path):
     out_path = tmp_path / "up.out"
     log = open(out_path, "w+")
     p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--router", f"tcp/127.0.0.1:{zport}",
-                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--console-port", str(cport),
+                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--console-port", str(cport), "--webxr-port", "0",
                           "--logs", str(tmp_path / "logs")], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
         line = wait_until(lambda: re.search(r"Operator console: (http://127\.0\.0\.1:\d+)/", out_path.read_text())

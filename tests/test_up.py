@@ -34,7 +34,7 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
     endpoint = f"tcp/127.0.0.1:{zport}"
     log = open(tmp_path / "up.out", "w+")
     p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--router", endpoint,
-                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--console-port", str(cport),
+                          "--quest-host", "127.0.0.1", "--quest-port", str(qport), "--console-port", str(cport), "--webxr-port", "0",
                           "--logs", str(tmp_path / "logs")],
                          cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
     session = None

@@ -593,3 +593,46 @@ def test_an_address_not_allowed_is_refused_until_paired(router, tmp_path):
                                      b.proc.output()), WAIT, what="the page closed for its unpairing")
     finally:
         b.stop()
+
+
+def test_up_sim_serves_the_webxr_page(tmp_path):
+    """``t2h up --sim`` starts the bridge with its WebXR page (one process for both front ends), prints its
+    address, and stops it with the rest."""
+    import os
+
+    zport, qport, wport = free_port(), free_port(), free_port()
+    out = tmp_path / "up.out"
+    log = open(out, "w+")
+    p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--no-autonomy", "--router",
+                          f"tcp/127.0.0.1:{zport}", "--quest-host", "127.0.0.1", "--quest-port", str(qport),
+                          "--console-port", "0", "--webxr-port", str(wport), "--logs", str(tmp_path / "logs")],
+                         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = wait_until(lambda: re.search(r"Quest Browser \(no app\): open (https://127\.0\.0\.1:\d+/)", out.read_text())
+                          or p.poll() is not None, STARTUP, what="the WebXR page's address")
+        assert p.poll() is None, out.read_text()
+        assert line.group(1) == f"https://127.0.0.1:{wport}/"
+        cert = Path(os.environ["XDG_STATE_HOME"]) / "t2h" / "quest-webxr-panda-quest_bridge.crt"
+        wait_until(lambda: cert.exists(), STARTUP, what="the bridge's certificate")
+
+        def served():
+            try:
+                return get(line.group(1), tls_context(cert))[0] == 200
+            except OSError:
+                return False
+        wait_until(served, STARTUP, interval=0.3, what="the page served")
+        bridge_log = (tmp_path / "logs").glob("quest_bridge*.log")
+        assert any(fingerprint_sha256(cert.read_bytes()) in f.read_text() for f in bridge_log)
+        p.send_signal(signal.SIGINT)
+        assert p.wait(60) == 0
+        stopped = [ln for ln in out.read_text().splitlines() if ln.startswith("stopped:")]
+        assert stopped and "quest_bridge=0" in stopped[0], out.read_text()
+    finally:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        log.close()

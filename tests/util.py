@@ -247,7 +247,8 @@ class SimLoop:
         self.zport, self.quest_port = free_port(), free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.zport}"
         args = up.build_parser().parse_args(["--sim", "--router", self.endpoint, "--quest-host", "127.0.0.1",
-                                             "--quest-port", str(self.quest_port), "--console-port", "0"])
+                                             "--quest-port", str(self.quest_port), "--console-port", "0",
+                                             "--webxr-port", "0"])
         self.argv = dict(up.plan(args, self.endpoint))
         for name, sets in (extra or {}).items():
             self.argv[name] = self.argv[name] + sets

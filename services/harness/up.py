@@ -9,7 +9,9 @@ one-line status (feedback, gripper width, autonomy) until SIGINT/SIGTERM, and st
 started, by PID.
 
 The operator's console (``t2h console``, a web page on 127.0.0.1:8090) starts with them and its
-address is printed (``--console-port 0``: none).
+address is printed (``--console-port 0``: none); so does the Quest bridge's WebXR page (the
+controller in the headset's browser, HTTPS on port 8443 of the bridge's address; ``--webxr-port 0``:
+none).
 
 Without ``--sim`` it starts the same set with the drivers of ``--config`` (a real DIGIT, franky):
 the same processes, your hardware.
@@ -66,6 +68,9 @@ def plan(args: argparse.Namespace, endpoint: str) -> list[tuple[str, list[str]]]
     extra["haptics"] += ["--set", "haptics.calibrate_on_start=true"]
     extra["quest_bridge"] += ["--set", f"quest_bridge.port={args.quest_port}",
                               "--set", f'quest_bridge.host="{args.quest_host}"']
+    if webxr_enabled(args):  # one bridge serves both front ends: one core decides who drives
+        extra["quest_bridge"] += ["--set", "quest_bridge.webxr.enabled=true",
+                                  "--set", f"quest_bridge.webxr.port={args.webxr_port}"]
     world = args.sim
     if world:
         from t2h.services.sim import objects
@@ -97,6 +102,14 @@ def console_enabled(args: argparse.Namespace) -> bool:
     return bool(args.console_port) and importlib.util.find_spec("aiohttp") is not None
 
 
+def webxr_enabled(args: argparse.Namespace) -> bool:
+    """The bridge's WebXR page is served when asked for (a port) and installed (the webxr extra)."""
+    import importlib.util
+
+    return bool(getattr(args, "webxr_port", 0)) and all(importlib.util.find_spec(m) is not None
+                                                       for m in ("aiohttp", "cryptography"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="t2h up", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -112,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quest-port", type=int, default=10000, help="port the Quest bridge listens on")
     p.add_argument("--console-port", type=int, default=8090,
                    help="port of the operator's console page on 127.0.0.1 (0 = no console)")
+    p.add_argument("--webxr-port", type=int, default=8443,
+                   help="HTTPS port of the Quest bridge's WebXR page on --quest-host (0 = no page)")
     p.add_argument("--no-autonomy", action="store_true", help="do not start the slip-prevention autonomy")
     p.add_argument("--logs", default="out/up/logs", help="folder for the services' logs")
     p.add_argument("--duration", type=float, default=0.0, help="stop by itself after this many seconds (0 = never)")
@@ -180,6 +195,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  Operator console: http://127.0.0.1:{args.console_port}/  (a browser on this machine)"
                   if console_enabled(args) else "  Operator console: not installed (pip install 't2h[console]')",
                   flush=True)
+        if args.webxr_port:
+            webxr = ", ".join(f"https://{a}:{args.webxr_port}/" for a in
+                              (local_addresses() if args.quest_host in ("0.0.0.0", "::") else [args.quest_host]))
+            print(f"  Quest Browser (no app): open {webxr}, accept the self-signed certificate (its SHA-256 is in "
+                  "the quest_bridge log), Enter VR" if webxr_enabled(args) else
+                  "  WebXR page: not installed (pip install 't2h[webxr]')", flush=True)
         t0 = time.monotonic()
         tty = sys.stderr.isatty()
         last_print = 0.0
