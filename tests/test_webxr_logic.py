@@ -145,6 +145,23 @@ def test_velocity_by_finite_differences_when_xrpose_has_none():
     assert u2.linear == (0.0, 0.0, 0.0) and u2.angular == (0.0, 0.0, 0.0)
 
 
+def test_bunched_frames_keep_the_estimate_and_difference_over_the_longer_span():
+    """Frames that come together (a busy browser), or with the same time, say nothing about the speed on their
+    own: the estimate is kept and the next difference spans from the older pose."""
+    hands = PageHands()
+    pose = {"lin": None, "ang": None}
+    hands.updates(parse_message(frame(0.0, 0, pos=[0.0, 1.0, 0.0], **pose), 4096))
+    (u,) = hands.updates(parse_message(frame(20.0, 1, pos=[0.002, 1.0, 0.0], **pose), 4096))
+    assert u.linear == pytest.approx((0.1, 0.0, 0.0))
+    for i, (t, x) in enumerate(((20.0, 0.002), (21.0, 0.0021), (22.5, 0.00225))):  # bunched: kept
+        (u,) = hands.updates(parse_message(frame(t, 2 + i, pos=[x, 1.0, 0.0], **pose), 4096))
+        assert u.linear == pytest.approx((0.1, 0.0, 0.0))
+    (u,) = hands.updates(parse_message(frame(30.0, 9, pos=[0.0026, 1.0, 0.0], **pose), 4096))
+    assert u.linear == pytest.approx((0.06, 0.0, 0.0))  # from the pose at 20 ms: 0.6 mm in 10 ms
+    (u,) = hands.updates(parse_message(frame(25.0, 10, pos=[0.0, 1.0, 0.0], **pose), 4096))
+    assert u.linear == (0.0, 0.0, 0.0)  # time going backwards: start again
+
+
 @pytest.mark.parametrize("axis", [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (0.6, 0.0, 0.8)])
 def test_angular_velocity_of_a_rotation_either_sign(axis):
     w = 0.8  # rad/s

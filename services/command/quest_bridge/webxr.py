@@ -24,10 +24,11 @@ many entries, a message over its byte bound) is a :class:`PageError`: that messa
   ``grip_trigger`` (value), ``buttons[4]`` A/X -> ``button_a`` (pressed), ``buttons[5]`` B/Y ->
   ``button_b`` (pressed), ``axes[2], axes[3]`` thumbstick -> ``thumbstick`` = (x, -y): WebXR's stick
   y grows towards the user, the Quest apps' grows away from them. A missing entry is released.
-- velocity: XRPose's where given, else finite differences of two consecutive poses at most
-  ``max_gap_ms`` apart (page time), else zero. A controller that is not tracked, or whose position
-  is only estimated (``emulatedPosition``), sends zero linear velocity: a lost controller never
-  keeps the arm moving at its last speed.
+- velocity: XRPose's where given, else finite differences of two poses at least ``MIN_DT_MS`` and
+  at most ``max_gap_ms`` apart (page time: frames that come bunched together, or with the same
+  time, keep the previous estimate and difference over the longer span next time), else zero. A
+  controller that is not tracked, or whose position is only estimated (``emulatedPosition``),
+  sends zero linear velocity: a lost controller never keeps the arm moving at its last speed.
 
 **Vibration that ends by itself** (:class:`PulsePlanner`): the core says, per hand, what the operator
 should feel (the same schedule as the ROS-TCP apps: every new feedback value, zero as soon as the
@@ -68,6 +69,8 @@ MAX_AXES = 8
 #: no pose coordinate [m] or velocity [m/s, rad/s] a controller can have is this large
 MAX_ABS = 1.0e4
 MS = 1_000_000  # ns
+#: finite differences span at least this [ms]: a shorter one is all rounding noise (poses come in µm)
+MIN_DT_MS = 4.0
 
 
 class PageError(ValueError):
@@ -214,9 +217,13 @@ def angular_velocity(q0: Quat, q1: Quat, dt_s: float) -> Vec3:
 
 @dataclass
 class _Track:
+    """The pose finite differences start from, and the newest estimate."""
+
     t_ms: float | None = None
     position: Vec3 | None = None
     orientation: Quat | None = None
+    linear: Vec3 = (0.0, 0.0, 0.0)
+    angular: Vec3 = (0.0, 0.0, 0.0)
 
 
 def _pressed(buttons: tuple[tuple[bool, float], ...], i: int) -> bool:
@@ -254,34 +261,33 @@ class PageHands:
 
     def _velocity(self, h: HandSample, t_ms: float, tr: _Track) -> tuple[Vec3, Vec3]:
         zero = (0.0, 0.0, 0.0)
-        dt_ms = None if tr.t_ms is None else t_ms - tr.t_ms
-        usable = dt_ms is not None and 0.0 < dt_ms <= self.max_gap_ms
         if h.position is None or h.orientation is None:  # not tracked: nothing moves
             self.zeroed += 1
             self._tracks[h.hand] = _Track()
             return zero, zero
-        if h.emulated:
-            lin = zero  # the position is an estimate: never drive the arm from it
-        elif h.linear is not None:
-            lin = h.linear
-        elif usable and tr.position is not None:
-            lin = tuple((p - q) / (dt_ms / 1e3) for p, q in zip(h.position, tr.position))
-        else:
-            lin = zero
-        if h.angular is not None:
-            ang = h.angular
-        elif usable and tr.orientation is not None:
-            ang = angular_velocity(tr.orientation, h.orientation, dt_ms / 1e3)
-        else:
-            ang = zero
+        dt_ms = None if tr.t_ms is None else t_ms - tr.t_ms
         if h.linear is not None and h.angular is not None:
             self.from_pose += 1
-        elif usable:
+            self._tracks[h.hand] = _Track(t_ms, h.position, h.orientation)
+            return (zero if h.emulated else h.linear), h.angular
+        if dt_ms is not None and 0.0 <= dt_ms < MIN_DT_MS:
+            # bunched frames: the span is too short to tell; keep the estimate and the older reference
+            lin, ang = tr.linear, tr.angular
             self.from_differences += 1
-        else:
+        elif dt_ms is not None and MIN_DT_MS <= dt_ms <= self.max_gap_ms:
+            lin = tuple((p - q) / (dt_ms / 1e3) for p, q in zip(h.position, tr.position))
+            ang = angular_velocity(tr.orientation, h.orientation, dt_ms / 1e3)
+            self._tracks[h.hand] = _Track(t_ms, h.position, h.orientation, lin, ang)
+            self.from_differences += 1
+        else:  # the first pose, a gap over max_gap_ms, or time going backwards: nothing to differ from
+            lin = ang = zero
+            self._tracks[h.hand] = _Track(t_ms, h.position, h.orientation)
             self.zeroed += 1
-        self._tracks[h.hand] = _Track(t_ms, h.position, h.orientation)
-        return lin, ang
+        if h.linear is not None:
+            lin = h.linear
+        if h.angular is not None:
+            ang = h.angular
+        return (zero if h.emulated else lin), ang
 
 
 # --------------------------------------------------------------------------------------------
