@@ -26,6 +26,7 @@ from t2h.services.command.quest_bridge.webxr import (
     WEBXR_APP,
     PageError,
     PageHands,
+    Pulse,
     PulsePlanner,
     TokenBucket,
     angular_velocity,
@@ -265,6 +266,13 @@ def test_stop_all_stops_every_vibrating_hand():
     planner.command("left", 0.0, 0.0, clock())
     assert [(p.hand, p.amplitude) for p in planner.stop_all()] == [("right", 0.0)]
     assert planner.stop_all() == []
+
+
+def test_the_page_gets_each_pulse_with_its_number_and_the_bridges_send_time():
+    assert Pulse("right", 0.1234567, 1.0, 200.0, renewal=True).message(3, 1_700_000_000_123_456_789) == {
+        "type": "haptic", "seq": 3, "t": 1_700_000_000_123.457, "hand": "right", "amplitude": 0.123457,
+        "frequency": 1.0, "duration_ms": 200.0}
+    assert Pulse("left", 0.0, 0.0, 0.0).message(4, 0)["duration_ms"] == 0.0  # a stop
 
 
 def test_pulse_lengths_shorter_than_the_renewal_are_refused():

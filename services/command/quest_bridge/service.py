@@ -104,6 +104,7 @@ class QuestBridgeService(Service):
         self.webxr = None
         self.pages: dict[int, tuple[PageHands, PulsePlanner]] = {}
         self._page_control: dict[int, str] = {}
+        self._page_seq: dict[int, int] = {}  # haptic messages sent to each page (their seq: a gap = one lost)
         if cfg.webxr.enabled:
             self.webxr = self._start_webxr(cfg, ids.__next__)
 
@@ -290,13 +291,15 @@ class QuestBridgeService(Service):
             self._peers.pop(ev.conn, None)
             self.pages.pop(ev.conn, None)
             self._page_control.pop(ev.conn, None)
+            self._page_seq.pop(ev.conn, None)
             core.remove_client(ev.conn, self.sim_ns())
         return []
 
     def send_pulses(self, conn: int, pulses) -> None:
         for p in pulses:
             self.stats["pulses_out"] += 1
-            self.webxr.send(conn, p.message(self.stats["pulses_out"]))
+            seq = self._page_seq[conn] = self._page_seq.get(conn, 0) + 1
+            self.webxr.send(conn, p.message(seq, self.clock.now_ns()))
 
     def renew_pulses(self, now: int) -> None:
         for conn, (_, planner) in self.pages.items():

@@ -36,7 +36,10 @@ feedback is stale or the haptics service gone). A page does not get a level to h
 of ``pulse_ms`` that end by themselves, renewed every ``pulse_renew_ms`` while the core's value is
 above zero, and at once when the value changes. So a dead bridge, a stalled link or a closed page
 leave the controller vibrating at most ``pulse_ms`` after the last pulse (200 ms by default: 2x the
-100 ms renewal), instead of the Quest apps' 2 s auto-stop.
+100 ms renewal), instead of the Quest apps' 2 s auto-stop. Each goes out as
+``{"type": "haptic", "seq": n, "t": ms, "hand": ..., "amplitude": a, "frequency": f, "duration_ms": d}``
+(:meth:`Pulse.message`: ``seq`` counts this page's haptic messages from 1, ``t`` is the bridge's send
+time; ``duration_ms`` 0 = stop now).
 
 **Who may talk** (:func:`refusal`): the page is served under IP literals, ``localhost`` and the
 configured host names only (DNS rebinding), and its WebSocket opens only from the page's own origin
@@ -305,9 +308,13 @@ class Pulse:
     duration_ms: float
     renewal: bool = False  # the same value again (not a change)
 
-    def message(self, seq: int) -> dict:
-        return {"type": "haptic", "seq": seq, "hand": self.hand, "amplitude": round(self.amplitude, 6),
-                "frequency": round(self.frequency, 6), "duration_ms": self.duration_ms}
+    def message(self, seq: int, stamp_ns: int) -> dict:
+        """The page's ``haptic`` message; ``t`` = when the bridge sent it [ms since the epoch, the bridge's
+        clock: the stamp of its Zenoh messages], so a page's log tells the bridge's schedule from its own
+        delivery delays."""
+        return {"type": "haptic", "seq": seq, "t": round(stamp_ns / MS, 3), "hand": self.hand,
+                "amplitude": round(self.amplitude, 6), "frequency": round(self.frequency, 6),
+                "duration_ms": self.duration_ms}
 
 
 @dataclass

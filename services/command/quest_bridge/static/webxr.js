@@ -7,8 +7,9 @@
 // bridge then differentiates the pose), the xr-standard gamepad's buttons and axes. The bridge maps
 // them (services/command/quest_bridge/webxr.py).
 // In: "hello" (the bridge's parameters), "status" (who drives), "haptic" (play this amplitude for
-// duration_ms; 0 = stop). A pulse ends by itself: when the bridge stops renewing it (bridge gone, link
-// dead), the controller is quiet within duration_ms. A closed socket stops every controller at once.
+// duration_ms; 0 = stop; seq numbers this page's haptic messages, t is when the bridge sent it). A pulse
+// ends by itself: when the bridge stops renewing it (bridge gone, link dead), the controller is quiet
+// within duration_ms. A closed socket stops every controller at once.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -25,7 +26,8 @@ const stats = { framesSent: 0, framesSkipped: 0, pulsesPlayed: 0, stops: 0, hapt
                 actuator: "none", lastError: "" };
 const played = { left: { amplitude: 0, until: 0 }, right: { amplitude: 0, until: 0 } };
 let rateCount = 0, rateT0 = performance.now();
-window.t2hWebxr = { stats, played, state: () => ({ live, control, inSession: session !== null, hello }) };
+const received = [];        // [epoch ms here, seq, amplitude, epoch ms at the bridge] of the newest haptic messages
+window.t2hWebxr = { stats, played, received, state: () => ({ live, control, inSession: session !== null, hello }) };
 
 // ---- connection to the bridge -----------------------------------------------------------------------
 function setLive(on, why) {
@@ -118,6 +120,8 @@ function play(m) {
   const amplitude = Math.max(0, Math.min(1, Number(m.amplitude) || 0));
   const ms = Math.max(0, Math.min(5000, Number(m.duration_ms) || 0));
   played[hand] = { amplitude, until: amplitude > 0 ? performance.now() + ms : 0 };
+  received.push([performance.timeOrigin + performance.now(), m.seq, amplitude, Number(m.t) || 0]);  // diagnostics
+  if (received.length > 2000) received.splice(0, 1000);
   const src = sourceFor(hand);
   if (src === null || !actuate(src.gamepad, amplitude, ms)) { stats.hapticsIgnored += 1; return; }
   if (amplitude > 0) stats.pulsesPlayed += 1; else stats.stops += 1;
