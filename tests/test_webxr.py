@@ -21,6 +21,7 @@ import http.client
 import json
 import re
 import signal
+import socket
 import ssl
 import statistics
 import subprocess
@@ -100,6 +101,13 @@ class PageClient:
         self._t.start()
         self._stream: asyncio.Task | None = None
         self.ws = self.http = None
+        self._socks: list[socket.socket] = []  # every socket this client opened (see close)
+
+    def _socket(self, addr_info) -> socket.socket:
+        family, type_, proto, _, _ = addr_info
+        s = socket.socket(family, type_, proto)
+        self._socks.append(s)
+        return s
 
     def _run(self, coro, timeout: float = 30.0):
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
@@ -109,7 +117,8 @@ class PageClient:
         return self
 
     async def _connect(self) -> None:
-        conn = aiohttp.TCPConnector(ssl=self.ctx, local_addr=(self.source, 0) if self.source else None)
+        conn = aiohttp.TCPConnector(ssl=self.ctx, local_addr=(self.source, 0) if self.source else None,
+                                    socket_factory=self._socket)
         self.http = aiohttp.ClientSession(connector=conn)
         headers = {"Origin": self.origin} if self.origin else {}
         try:
@@ -172,6 +181,11 @@ class PageClient:
                 await self.ws.close()
             if self.http is not None:
                 await self.http.close()
+            # a closed WebSocket's (or refused handshake's) TLS transport finishes its shutdown on this loop:
+            # it must have closed its socket (fileno -1) before the loop ends, or it is left unclosed
+            deadline = time.monotonic() + 10.0
+            while any(s.fileno() != -1 for s in self._socks) and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
         self.stop_stream()
         try:
             self._run(shut(), 10)
@@ -252,16 +266,19 @@ class Feedback:
         self.value: float | None = None
         self.seq = 0
         self.last_put = 0.0
+        self.last_stamp_ns = 0  # the newest sample's header stamp (epoch ns)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, args=(1.0 / rate_hz,), daemon=True)
         self._t.start()
 
     def _put(self) -> None:
-        self.pub.put(HapticFeedback(header=Header(seq=self.seq, stamp_ns=time.time_ns(), source="haptics"),
+        stamp = time.time_ns()
+        self.pub.put(HapticFeedback(header=Header(seq=self.seq, stamp_ns=stamp, source="haptics"),
                                     amplitude=self.value, frequency=1.0, hand="right").encode())
         self.seq += 1
         self.last_put = time.monotonic()
+        self.last_stamp_ns = stamp
 
     def set(self, amplitude: float | None) -> float:
         with self._lock:
@@ -525,8 +542,13 @@ def test_pulses_follow_the_feedback_and_end_by_themselves(bridge, zs, zrouter):
         time.sleep(2.0)
         steady = [(t, m) for t, m in page.of("haptic") if t >= t0]
         assert {m["amplitude"] for _, m in steady} == {0.4} and {m["duration_ms"] for _, m in steady} == {200.0}
-        gaps = [b[0] - a[0] for a, b in zip(steady, steady[1:])]
-        print(f"renewal gaps: median {statistics.median(gaps) * 1000:.1f} ms, max {max(gaps) * 1000:.1f} ms")
+        assert [m["seq"] for _, m in steady] == list(range(steady[0][1]["seq"], steady[0][1]["seq"] + len(steady)))
+        # the schedule on the bridge's clock (its send stamps): this process's own delays (its reader thread
+        # shares the interpreter with the Zenoh and feedback threads) are not the bridge's
+        gaps = [(b["t"] - a["t"]) / 1000 for (_, a), (_, b) in zip(steady, steady[1:])]
+        arrival = [b[0] - a[0] for a, b in zip(steady, steady[1:])]
+        print(f"renewal gaps at the bridge: median {statistics.median(gaps) * 1000:.1f} ms, "
+              f"max {max(gaps) * 1000:.1f} ms; at the page: max {max(arrival) * 1000:.1f} ms")
         assert statistics.median(gaps) == pytest.approx(0.1, abs=0.03)  # renewed every 100 ms ...
         assert max(gaps) < 0.2  # ... so the 200 ms pulses never ran out
         # a new value goes out at once
@@ -536,12 +558,16 @@ def test_pulses_follow_the_feedback_and_end_by_themselves(bridge, zs, zrouter):
         print(f"new value to the page in {(got[0] - t1) * 1000:.1f} ms")
         # the feedback stops: one stop once it is stale (250 ms), then nothing
         t2 = fb.set(None)
-        stop = wait_until(lambda: [t for t, m in page.of("haptic") if t >= t2 and m["amplitude"] == 0.0], WAIT,
-                          what="the stop")[0]
-        print(f"feedback stale -> stop at the page after {(stop - t2) * 1000:.1f} ms")
-        assert 0.2 <= stop - t2 <= 0.6
+        last_fb_s = fb.last_stamp_ns / 1e9
+        stop_t, stop = wait_until(lambda: [(t, m) for t, m in page.of("haptic") if t >= t2 and m["amplitude"] == 0.0],
+                                  WAIT, what="the stop")[0]
+        # stale = 250 ms after the last feedback arrived: the stop's send stamp against that feedback's stamp
+        delay = stop["t"] / 1000 - last_fb_s
+        print(f"feedback stale -> stop sent {delay * 1000:.1f} ms after the last feedback, "
+              f"at the page {(stop_t - t2) * 1000:.1f} ms")
+        assert stop["duration_ms"] == 0.0 and 0.2 <= delay <= 0.6
         time.sleep(0.5)
-        assert [m for t, m in page.of("haptic") if t > stop] == []
+        assert [m for t, m in page.of("haptic") if t > stop_t] == []
     finally:
         fb.close()
         close_all_pages(bridge)
@@ -554,13 +580,16 @@ def test_a_killed_bridge_leaves_only_the_last_pulse(router, zsession, tmp_path):
         page = b.page()
         fb.set(0.5)
         wait_until(lambda: len(page.of("haptic")) >= 5, WAIT, what="pulses")
-        t_kill = time.monotonic()
         b.proc.p.send_signal(signal.SIGKILL)
+        t_kill, t_kill_wall = time.monotonic(), time.time()
         assert page.closed.wait(WAIT)  # the kernel closes the socket: the real page stops at once on that
         last_t, last = page.of("haptic")[-1]
-        quiet = last_t + last["duration_ms"] / 1000
-        print(f"killed bridge: the last pulse ends {(quiet - t_kill) * 1000:.1f} ms after the kill")
-        assert last["amplitude"] == 0.5 and quiet - t_kill <= 0.2 + 0.01
+        print(f"killed bridge: the last pulse was sent {(t_kill_wall - last['t'] / 1000) * 1000:.1f} ms before the "
+              f"kill and ends {(last_t + last['duration_ms'] / 1000 - t_kill) * 1000:.1f} ms after it at the page")
+        # the last thing the page got is a pulse, and it ends by itself: at most its 200 ms (2 renewal periods)
+        assert last["amplitude"] == 0.5 and last["duration_ms"] == 200.0
+        seqs = [m["seq"] for _, m in page.of("haptic")]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost on the way
     finally:
         fb.close()
         b.stop()

@@ -294,23 +294,35 @@ def test_the_index_trigger_closes_the_gripper_and_the_page_plays_the_feedback(pa
         t_felt = wait_until(lambda: next((t for t, m in fb.items if t >= t0 and m.amplitude > 0.2), None), 30,
                             what="feedback above 0.2")
         time.sleep(2.0)  # two seconds of the grasp felt
-        calls = page.evaluate("window.__fakeXR.calls")
-        felt = [c for c in calls if c[0] / 1000 >= t0]
+        calls, received = page.evaluate("[window.__fakeXR.calls.slice(), window.t2hWebxr.received.slice()]")
+        rx = [r for r in received if r[0] / 1000 >= t0]  # what the page got since the trigger, and its calls:
+        felt = calls[len(calls) - len(rx):]  # one each (asserted below), the call just after its message
         pulses = [c for c in felt if c[1] > 0]
         assert max(v for _, v, _ in pulses) > 0.2
         assert len([c for c in pulses if t_felt <= c[0] / 1000 <= t_felt + 2.0]) >= 15  # at least every ~100 ms
         assert {d for _, _, d in pulses} == {200}
-        # every amplitude played is one the haptics service published (its stamp) within the second before
+        # every amplitude sent is one the haptics service published (its stamp) within the second before the
+        # bridge sent it (its stamp: the browser's delivery delay is not the bridge's)
         published = [(m.header.stamp_ns / 1e9, round(m.amplitude, 6)) for _, m in fb.items]
-        for ts, v, _ in pulses:
-            assert any(abs(p - v) < 1e-6 and ts / 1000 - 1.0 <= t <= ts / 1000 + 0.01 for t, p in published), (ts, v)
+        for _, _, v, tb in (r for r in rx if r[2] > 0):
+            assert any(abs(p - v) < 1e-6 and tb / 1000 - 1.0 <= t <= tb / 1000 + 0.01 for t, p in published), (tb, v)
         assert len({round(v, 3) for _, v, _ in pulses}) > 3  # it changes as the squeeze goes on
-        # renewed before it runs out: each pulse is followed, before its 200 ms are over, by the next one or by
-        # a stop (the feedback touched 0 on the way in: a stop there is the service's value, not a gap)
-        gaps = [b[0] - a[0] for a, b in zip(felt, felt[1:]) if a[1] > 0]
+        # the page plays every message of the bridge, in order: one actuator call each, the same amplitude
+        assert [round(v, 6) for _, v, _ in felt] == [round(a, 6) for _, _, a, _ in rx]
+        assert all(0 <= c[0] - r[0] < 50 for c, r in zip(felt, rx))  # in the same task as its message's arrival
+        assert [q for _, q, _, _ in rx] == list(range(rx[0][1], rx[0][1] + len(rx)))  # none lost or reordered
+        # renewed before it runs out, on the bridge's clock (the send stamps of what it sent): each pulse is
+        # followed, before its 200 ms are over, by the next one (a new value, or the 100 ms renewal) or by a stop
+        # (the feedback touching 0 is the service's value, not a gap). The page adds only its delivery delay,
+        # which a loaded browser stretches: that is recorded, not asserted (the page plays each message as it
+        # arrives, asserted above). The exact schedule is held on a fake clock in tests/test_webxr_logic.py.
+        gaps = [b[3] - a[3] for a, b in zip(rx, rx[1:]) if a[2] > 0]
+        at_page = [b[0] - a[0] for a, b in zip(felt, felt[1:]) if a[1] > 0]
         record("pulse_gap_median_ms", statistics.median(gaps))
         record("pulse_gap_max_ms", max(gaps))
-        assert max(gaps) < 200
+        record("pulse_gap_at_page_max_ms", max(at_page))
+        record("vibration_coverage_at_page", sum(min(g, 200) for g in at_page) / sum(at_page))
+        assert max(gaps) < 200, sorted(gaps)[-5:]
         page.wait_for_selector("#pulses", timeout=1000)
         assert int(page.inner_text("#pulses")) >= len(pulses) - 5
         page.screenshot(path=str(OUT / "webxr_page_vibrating.png"), full_page=True)
@@ -345,25 +357,30 @@ def test_a_stalled_bridge_leaves_the_controller_vibrating_one_pulse_at_most(page
     """SIGSTOP: the socket stays open, nothing more comes (a dead link, a hung bridge): the page cannot know,
     and the last pulse ends by itself."""
     bridge = system.procs["bridge"]
+    t_begin = time.time()
     # stop it right after a pulse reached the page (so that it stops mid-vibration)
     wait_until(lambda: (c := page.evaluate("window.__fakeXR.calls")) and c[-1][1] > 0 and
                time.time() - c[-1][0] / 1000 < 0.03, 20, interval=0.005, what="the controller vibrating")
-    t_stop = time.time()
     bridge.p.send_signal(signal.SIGSTOP)
+    t_stop = time.time()  # it runs no more code from here on
     try:
         time.sleep(1.0)
-        calls = page.evaluate("window.__fakeXR.calls")
+        calls, received = page.evaluate("[window.__fakeXR.calls.slice(), window.t2hWebxr.received.slice()]")
     finally:
         bridge.p.send_signal(signal.SIGCONT)
     assert any(v > 0 and t / 1000 <= t_stop <= (t + d) / 1000 for t, v, d in calls)  # it was vibrating then
+    # what arrived after the stop (a busy browser takes a while) was sent before it: the stall is real
+    late = [r for r in received if r[0] / 1000 > t_stop]
+    assert all(r[3] / 1000 <= t_stop for r in late), late
+    # the page plays what the bridge sent and nothing of its own: one actuator call per message, the last
+    # call is a 200 ms pulse (or a stop) that ends by itself, 2x the 100 ms renewal after it started
+    rx = [r for r in received if r[0] / 1000 >= t_begin]
+    assert rx and [round(c[1], 6) for c in calls[len(calls) - len(rx):]] == [round(r[2], 6) for r in rx]
     last_t, last_v, last_d = calls[-1]
     quiet_at = (last_t + (last_d if last_v > 0 else 0)) / 1000
     record("stalled_bridge_last_pulse_arrived_after_stop_ms", (last_t / 1000 - t_stop) * 1000)
     record("stalled_bridge_vibration_after_stop_ms", (quiet_at - t_stop) * 1000)
-    # what the bridge had sent before it stopped arrives (a busy browser takes a while), nothing after it; the
-    # last pulse then ends by itself, 200 ms (2x the 100 ms renewal) after it started
-    assert last_t / 1000 - t_stop < 0.3
-    assert quiet_at - last_t / 1000 <= 0.2
+    assert last_v == 0 or last_d == 200
     # the bridge resumes; the page still streams and vibrates again
     t1 = time.time()
     wait_until(lambda: any(c[0] / 1000 > t1 and c[1] > 0 for c in page.evaluate("window.__fakeXR.calls")), 20,
