@@ -49,7 +49,7 @@ class WebXRConfig(Frozen):
     certificate: str = Field("auto", min_length=1, description="TLS certificate (PEM): 'auto' = $XDG_STATE_HOME/t2h/"
                                                  "quest-webxr-<robot>-<instance>.crt, created self-signed on first "
                                                  "run; else a path (created there if missing)")
-    key: str = Field("", description="its private key (PEM); '' = the certificate's path with .key")
+    key: str = Field("", description="its private key (PEM); '' (or 'auto') = the certificate's path with .key")
     allowed_hosts: list[str] = Field(default_factory=list,
                                      description="host names the page may be opened under besides IP literals and "
                                                  "localhost, e.g. [\"lab-pc.local\"] (DNS-rebinding guard)")

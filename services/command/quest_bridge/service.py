@@ -117,7 +117,7 @@ class QuestBridgeService(Service):
 
         w = cfg.webxr
         cert = state_path(w.certificate, f"quest-webxr-{self.robot}-{self.instance}.crt")
-        key = state_path(w.key, "") if w.key else cert.with_suffix(".key")
+        key = cert.with_suffix(".key") if w.key in ("", "auto") else state_path(w.key, "")
         files = load_or_create(cert, key, f"T2H quest bridge {self.robot}/{self.instance}")
         if files.created:
             self.log.warning("made a self-signed certificate for the WebXR page: %s (key %s)", files.cert, files.key)
