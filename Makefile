@@ -12,7 +12,7 @@ TEST_STAMP := $(VENV)/.t2h-test
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
 # may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests;
-# chromium for the console's browser tests.
+# chromium for the console's and the WebXR page's browser tests.
 TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium
 # Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
 # fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
@@ -36,8 +36,8 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim and console browser tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting, simulated-robot and console extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot, console and webxr extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console,webxr]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)
