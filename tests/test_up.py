@@ -36,7 +36,7 @@ class Up:
         self._log = open(self.out_path, "w")
         self.p = subprocess.Popen([sys.executable, "-m", "t2h", "up", "--sim", "--router", self.endpoint,
                                    "--quest-host", "127.0.0.1", "--quest-port", str(self.qport),
-                                   "--console-port", str(self.cport), "--logs", str(self.logs), *extra],
+                                   "--console-port", str(self.cport), "--webxr-port", "0", "--logs", str(self.logs), *extra],
                                   cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT, text=True)
 
     def out(self) -> str:
