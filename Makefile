@@ -7,13 +7,15 @@ BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO_STAMP := $(VENV)/.t2h-demo
 TEST_STAMP := $(VENV)/.t2h-test
+COMPOSE_STAMP := $(VENV)/.t2h-compose
 
-.PHONY: demo test lint bench venv clean docs toxiproxy
+.PHONY: demo test lint bench venv clean docs toxiproxy compose-up compose-down base-image
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
 # may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests;
-# chromium for the console's browser tests.
-TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium
+# chromium for the console's browser tests; podman, runc, netavark + aardvark-dns (service names) and
+# debootstrap (a base image without a registry) for the compose tests (tests/test_compose*.py).
+TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium podman runc netavark aardvark-dns debootstrap
 # Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
 # fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
 TOXIPROXY := github.com/Shopify/toxiproxy/v2/cmd/server@v2.11.0
@@ -28,7 +30,7 @@ $(DEMO_STAMP): pyproject.toml | $(BIN)/python
 	@touch $@
 	@echo "[setup] done: $$(du -sh $(VENV) | cut -f1) in $(VENV)"
 
-$(TEST_STAMP): pyproject.toml | $(BIN)/python
+$(TEST_STAMP): pyproject.toml Makefile | $(BIN)/python
 	@missing=""; for p in $(TEST_DEBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
@@ -36,8 +38,8 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$missing; \
 	  else echo "warning: missing Debian packages$$missing (franky-sim and console browser tests may fail): apt-get install$$missing"; fi; \
 	fi
-	@echo "[setup] installing T2H with the test, plotting, simulated-robot and console extras into $(VENV)"
-	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console]'
+	@echo "[setup] installing T2H with the test, plotting, simulated-robot, console and compose extras into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[test,plot,sim-robot,console,compose]'
 	@touch $@ $(DEMO_STAMP)
 
 venv: $(TEST_STAMP)
@@ -58,6 +60,30 @@ toxiproxy:
 
 test: lint toxiproxy
 	$(BIN)/python -m pytest
+
+# ---- containers: the simulated stack (robot site + operator on this machine), deploy/compose.sh ----
+# The engine is Docker Compose when a Docker daemon answers, else podman + podman-compose with
+# deploy/containers.conf. The Quest bridge (QUEST_PORT, 10000) and the console (CONSOLE_PORT, 8090)
+# are published on 127.0.0.1 (QUEST_HOST=0.0.0.0 / CONSOLE_HOST=... to change it).
+# BUILD_CA: a CA bundle pip trusts while building the image (TLS-intercepting proxies; empty = pip's own).
+BUILD_CA ?= $(wildcard /etc/ssl/certs/ca-certificates.crt)
+
+$(COMPOSE_STAMP): pyproject.toml | $(BIN)/python
+	@echo "[setup] installing T2H with t2h certs and podman-compose into $(VENV)"
+	@$(PIP) install --progress-bar off -q -e '.[certs,compose]'
+	@touch $@
+
+deploy/certs/robot.password: | $(COMPOSE_STAMP)
+	$(BIN)/t2h certs --out deploy/certs --robot-host localhost --robot-host "$$(hostname)"
+
+compose-up: $(COMPOSE_STAMP) deploy/certs/robot.password
+	BUILD_CA="$(BUILD_CA)" sh deploy/compose.sh up sim
+
+compose-down:
+	sh deploy/compose.sh down sim
+
+base-image:
+	sh deploy/base-image.sh "$$(sh deploy/compose.sh engine)" localhost/t2h-base:bookworm
 
 bench: $(DEMO_STAMP)
 	$(BIN)/t2h bench

@@ -1,28 +1,37 @@
 # Overlay: simulated DIGITs, kinematic robot, and the simulated object between the fingers
 # (the gripper starts open around ${SIM_OBJECT}, so a Quest operator feels the grasp at once).
+#   docker compose -f deploy/compose.yaml -f deploy/compose.sim.yaml --profile operator up -d
+# (what `make compose-up` starts). The world is one more role of the same image.
 services:
   sensor:
     command: ["sensor", "--set", "sensor.default.driver=sim"]
   commander:
     command: ["commander", "--set", "commander.backend=kinematic"]
   world:
-    image: t2h:latest
+    image: ${T2H_IMAGE:-t2h:latest}
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        BASE: ${T2H_BASE_IMAGE:-docker.io/library/python:3.12-slim}
     restart: unless-stopped
     stop_signal: SIGTERM
+    stop_grace_period: 10s
     command: ["world", "--set", 'world.object="${SIM_OBJECT:-plum}"', "--set", 'world.scene="grasp"']
     environment:
       T2H_ROBOT: ${T2H_ROBOT:-panda}
       T2H_ZENOH__CONNECT: '["tcp/router:7447"]'
       T2H_ZENOH__USER: robot
       T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/robot.password
-      T2H_SERVICE: world
+      T2H_HEALTH_FILE: /tmp/t2h-health
     volumes:
       - ./certs/robot.password:/etc/t2h/certs/robot.password:ro
     healthcheck:
-      test: ["CMD-SHELL", "t2h health $$T2H_SERVICE --timeout 2"]
-      interval: 10s
-      timeout: 8s
+      test: ["CMD", "t2h-healthcheck"]
+      interval: 5s
+      timeout: 3s
       retries: 3
+      start_period: 30s
     depends_on:
       router:
         condition: service_healthy

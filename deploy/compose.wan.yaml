@@ -1,5 +1,6 @@
-# The OPERATOR SITE of remote teleoperation, on its own (not an overlay):
-#   docker compose -f deploy/compose.wan.yaml up
+# The OPERATOR SITE, on its own (not an overlay): a remote operator over a WAN, or an operator PC
+# on the lab's LAN next to an edge box that runs the robot site (deploy/compose.yaml).
+#   docker compose -f deploy/compose.wan.yaml up -d          (podman-compose: the same arguments)
 # The Quest bridge and this site's router; the router dials the robot site's router over mutual
 # TLS (REMOTE_ROUTER in deploy/.env, the robot site's TLS port) with the operator's certificate and
 # password, and listens only on compose's private network (no Zenoh port is published here, nothing
@@ -13,16 +14,25 @@ x-operator-env: &operator-env
   T2H_ZENOH__CONNECT: '["tcp/router:7447"]'
   T2H_ZENOH__USER: operator
   T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/operator.password
+  T2H_HEALTH_FILE: /tmp/t2h-health
 
 x-service: &service
-  image: t2h:latest
+  image: ${T2H_IMAGE:-t2h:latest}
   build:
     context: ..
     dockerfile: deploy/Dockerfile
+    args:
+      BASE: ${T2H_BASE_IMAGE:-docker.io/library/python:3.12-slim}
   restart: unless-stopped
   stop_signal: SIGTERM
   stop_grace_period: 10s
   environment: *operator-env
+  healthcheck: &health
+    test: ["CMD", "t2h-healthcheck"]
+    interval: 5s
+    timeout: 3s
+    retries: 3
+    start_period: 30s
 
 services:
   router:
@@ -38,26 +48,17 @@ services:
       - ./certs/operator-key.pem:/etc/t2h/certs/operator-key.pem:ro
       - ./certs/operator-site-users.txt:/etc/t2h/certs/operator-site-users.txt:ro
       - ./certs/operator.password:/etc/t2h/certs/operator.password:ro
-    healthcheck:
-      test: ["CMD", "t2h", "health", "--router", "--set", 'zenoh.connect=["tcp/127.0.0.1:7447"]', "--timeout", "1"]
-      interval: 5s
-      timeout: 5s
-      retries: 10
-      start_period: 3s
+    # healthy while this router runs, whether or not the robot site answers (the WAN may be down:
+    # the bridge then sends no vibration and the commander's watchdog stops the arm)
+    healthcheck: {<<: *health, start_period: 10s}
 
   quest-bridge:
     <<: *service
     command: ["quest-bridge"]
-    ports: ["${QUEST_PORT:-10000}:10000"]
-    environment: {<<: *operator-env, T2H_SERVICE: quest_bridge}
+    # loopback unless asked otherwise: QUEST_HOST=0.0.0.0 lets a headset on the Wi-Fi connect
+    ports: ["${QUEST_HOST:-127.0.0.1}:${QUEST_PORT:-10000}:10000"]
     volumes:
       - ./certs/operator.password:/etc/t2h/certs/operator.password:ro
-    healthcheck:
-      test: ["CMD-SHELL", "t2h health $$T2H_SERVICE --timeout 2"]
-      interval: 10s
-      timeout: 8s
-      retries: 3
-      start_period: 10s
     depends_on:
       router:
         condition: service_healthy

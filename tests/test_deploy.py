@@ -1,9 +1,14 @@
-"""deploy/: the compose files and the shared config describe processes that actually start.
+"""deploy/: the compose files, the image and the shared config, checked as files (fast, no engine).
 
-There is no Docker engine here, so the compose files are checked the way compose would read them
-(YAML, anchors and merge keys, ${VAR:-default} from deploy/.env) and every container's command is
-run as ``t2h <command> --print-config`` with the container's environment and deploy/t2h.toml: a
-typo in a key, an option or a service name fails here instead of on the lab machine.
+The compose files are read the way compose reads them (YAML, anchors and merge keys,
+${VAR:-default} from deploy/.env; podman-compose's own `config` must agree) and every container's
+command is run as ``t2h <command> --print-config`` with the container's environment and
+deploy/t2h.toml: a typo in a key, an option or a service name fails here instead of on the lab
+machine. The files use only what Docker Compose and podman-compose both implement; every service
+runs the one image, built (never pulled), with a restart policy and the cheap healthcheck; the
+hardware overlay passes the DIGITs by their serial names (deploy/99-t2h-digit.rules); the
+Dockerfile's runtime stage is non-root without test or plotting packages; .dockerignore sends only
+what the Dockerfile copies. tests/test_compose.py builds and runs all of it under a real engine.
 
 The security rules are checked on the files too: no plain TCP published beyond the host's
 loopback, every container logs in with its role's identity and mounts only its own secrets, and
@@ -15,8 +20,11 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
+import tomllib
+from pathlib import Path
 
 import pytest
 import yaml
@@ -77,20 +85,15 @@ def print_config(command: list[str], environment: dict) -> subprocess.CompletedP
 def test_every_container_command_is_valid(stack):
     services = merged(*stack)
     expected = {"router", "quest-bridge"} if stack == ["compose.wan.yaml"] else {
-        "router", "sensor", "haptics", "autonomy", "commander", "quest-bridge"}
+        "router", "sensor", "haptics", "autonomy", "commander", "console", "quest-bridge"}
     assert expected <= set(services)
     for name, spec in services.items():
-        if "profiles" in spec and "command" not in spec:
-            continue  # switched off at this site
         command = spec["command"]
         assert command[0] in COMMANDS, f"{name}: unknown t2h command {command[0]}"
-        if command[0] not in {"router", "sensor", "haptics", "autonomy", "commander", "quest-bridge", "world"}:
-            continue
-        if command[0] == "world" and "world" not in COMMANDS:
-            pytest.fail("compose.sim.yaml starts `t2h world`, which does not exist")
         r = print_config(command, spec.get("environment") or {})
         assert r.returncode == 0, f"{name}: {' '.join(command)}\n{r.stderr}"
         cfg = json.loads(r.stdout)
+        assert cfg["health_file"] == "/tmp/t2h-health", f"{name}: its healthcheck reads that file"
         if name == "router":
             assert cfg["router"]["listen"] and cfg["router"]["listen"][0].endswith(":7447")
         elif spec.get("network_mode") == "host":  # outside compose's network: the host's published port
@@ -99,23 +102,151 @@ def test_every_container_command_is_valid(stack):
             assert cfg["zenoh"]["connect"] == ["tcp/router:7447"], f"{name} does not reach the router"
 
 
-def test_healthchecks_use_existing_service_names():
-    services = load("compose.yaml")["services"]
-    for name, spec in services.items():
-        test = spec["healthcheck"]["test"]
-        assert test[0] in ("CMD", "CMD-SHELL")
-        if name == "router":
-            assert "--router" in test
-        else:
-            assert spec["environment"]["T2H_SERVICE"] == name.replace("-", "_")
+@pytest.mark.parametrize("stack", STACKS, ids=lambda s: "+".join(s))
+def test_every_service_runs_the_one_image_with_a_healthcheck_and_a_restart_policy(stack):
+    for name, spec in merged(*stack).items():
+        assert spec["image"] == "t2h:latest", name
+        # an image with no build would be pulled from a registry (and none has it)
+        assert spec["build"]["context"] == ".." and spec["build"]["dockerfile"] == "deploy/Dockerfile", name
+        assert spec["build"]["args"] == {"BASE": dotenv()["T2H_BASE_IMAGE"]}, name
+        assert spec["restart"] == "unless-stopped", name
+        hc = spec["healthcheck"]
+        assert hc["test"] == ["CMD", "t2h-healthcheck"], name
+        # the file is rewritten at 1 Hz and is stale after 3 s: a check every 5 s, 3 misses = 15 s
+        assert hc["interval"] == "5s" and hc["retries"] == 3, name
+        assert spec["environment"]["T2H_HEALTH_FILE"] == "/tmp/t2h-health", name
 
 
 def test_ports_come_from_dotenv():
     env = dotenv()
-    services = load("compose.yaml")["services"]
-    assert services["router"]["ports"] == [f"127.0.0.1:{env['ZENOH_PORT']}:7447", f"{env['ZENOH_TLS_PORT']}:7448"]
-    assert services["quest-bridge"]["ports"] == [f"{env['QUEST_PORT']}:10000"]
-    assert "ports" not in load("compose.wan.yaml")["services"]["router"]  # the operator site only dials out
+    services = merged("compose.yaml", "compose.sim.yaml")
+    assert services["router"]["ports"] == [f"127.0.0.1:{env['ZENOH_PORT']}:7447",
+                                           f"{env['ZENOH_TLS_HOST']}:{env['ZENOH_TLS_PORT']}:7448"]
+    assert services["quest-bridge"]["ports"] == [f"{env['QUEST_HOST']}:{env['QUEST_PORT']}:10000"]
+    assert services["console"]["ports"] == [f"{env['CONSOLE_HOST']}:{env['CONSOLE_PORT']}:8090"]
+    operator_site = load("compose.wan.yaml")["services"]
+    assert operator_site["quest-bridge"]["ports"] == [f"{env['QUEST_HOST']}:{env['QUEST_PORT']}:10000"]
+    assert "ports" not in operator_site["router"]  # the operator site only dials out
+    # the headset's port and the page without login are on the host's loopback unless asked otherwise
+    assert env["QUEST_HOST"] == "127.0.0.1" and env["CONSOLE_HOST"] == "127.0.0.1"
+
+
+#: What the compose files may use: the keys Docker Compose and podman-compose both implement.
+PORTABLE_SERVICE_KEYS = {"image", "build", "command", "environment", "volumes", "ports", "healthcheck", "restart",
+                         "stop_signal", "stop_grace_period", "depends_on", "profiles", "devices", "group_add",
+                         "network_mode", "cap_add", "ulimits", "networks"}
+PORTABLE_TOP_KEYS = {"name", "services", "volumes", "networks"}
+PORTABLE_HEALTHCHECK_KEYS = {"test", "interval", "timeout", "retries", "start_period"}
+
+
+@pytest.mark.parametrize("name", ["compose.yaml", "compose.sim.yaml", "compose.hardware.yaml", "compose.wan.yaml"])
+def test_compose_files_use_only_what_both_engines_implement(name):
+    doc = load(name)
+    assert {k for k in doc if not k.startswith("x-")} <= PORTABLE_TOP_KEYS, name
+    for svc, spec in doc["services"].items():
+        assert set(spec) <= PORTABLE_SERVICE_KEYS, f"{name} {svc}: {set(spec) - PORTABLE_SERVICE_KEYS}"
+        assert set(spec.get("healthcheck") or {}) <= PORTABLE_HEALTHCHECK_KEYS, f"{name} {svc}"
+        for dep in (spec.get("depends_on") or {}).values():
+            assert set(dep) == {"condition"}, f"{name} {svc}"
+    # no container_name (PORTABLE_SERVICE_KEYS): names come from the project, so that two projects
+    # (a test run, the WAN pair) can run side by side
+
+
+def test_podman_compose_reads_every_stack_as_these_tests_do():
+    """podman-compose's own parse and merge of each stack (interpolation from deploy/.env, anchors,
+    overlays, profiles): the services and their commands and images are those the checks above read."""
+    pc = shutil.which("podman-compose") or str(Path(sys.executable).parent / "podman-compose")
+    assert Path(pc).exists(), "podman-compose is missing (the compose extra; make test installs it)"
+    for stack in STACKS:
+        args = [a for n in stack for a in ("-f", str(DEPLOY / n))]
+        env = {k: v for k, v in os.environ.items() if k not in dotenv()}  # deploy/.env decides
+        r = subprocess.run([pc, *args, "--profile", "operator", "config"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60, env=env)
+        assert r.returncode == 0, r.stderr
+        got = yaml.safe_load(r.stdout)["services"]
+        want = merged(*stack)
+        assert set(got) == set(want), stack
+        for svc, spec in want.items():
+            assert got[svc]["command"] == spec["command"], (stack, svc)
+            assert got[svc]["image"] == spec["image"], (stack, svc)
+            assert got[svc]["healthcheck"]["test"] == spec["healthcheck"]["test"], (stack, svc)
+
+
+def test_hardware_overlay_passes_each_digit_by_its_serial_name():
+    env = dotenv()
+    sensor = merged("compose.yaml", "compose.hardware.yaml")["sensor"]
+    ids = tomllib.loads((DEPLOY / "t2h.toml").read_text())["sensor"]["ids"]
+    serial = {"left": env["DIGIT_LEFT"], "right": env["DIGIT_RIGHT"]}
+    assert sorted(ids) == sorted(serial)
+    names = [f"/dev/digit-{serial[i]}" for i in ids]
+    assert sorted(sensor["devices"]) == sorted(f"{n}:{n}" for n in names)  # nothing else of the host's /dev
+    r = print_config(sensor["command"], sensor["environment"])
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads(r.stdout)["sensor"]
+    for i in ids:
+        assert cfg["per_sensor"][i]["device"] == f"/dev/digit-{serial[i]}", i
+        assert cfg["per_sensor"][i]["driver"] == "digit", i
+    text = "\n".join((DEPLOY / n).read_text() for n in ("compose.yaml", "compose.sim.yaml", "compose.hardware.yaml"))
+    assert "/dev/video" not in text  # the kernel's numbers change across reboots; serials do not
+
+
+def test_udev_rule_names_each_digit_by_its_serial():
+    rules = [line for line in (DEPLOY / "99-t2h-digit.rules").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    naming = [r for r in rules if "SYMLINK" in r]
+    assert len(naming) == 1
+    keys = dict(re.findall(r'([A-Z]+(?:\{[^}]*\})?)(?:==|\+=|=)"([^"]*)"', naming[0]))
+    assert keys["SUBSYSTEM"] == "video4linux"
+    assert keys["ATTRS{idVendor}"] == "2833" and keys["ATTRS{idProduct}"] == "0209"  # a DIGIT: USB 2833:0209
+    assert keys["ATTR{index}"] == "0"  # the capture node, not the UVC metadata node
+    assert keys["ENV{ID_SERIAL_SHORT}"] == "?*"
+    assert keys["SYMLINK"] == "digit-$env{ID_SERIAL_SHORT}"
+    assert keys["GROUP"] == "video" and keys["MODE"] == "0660"  # not world-readable
+
+
+def _dockerfile() -> str:
+    return (DEPLOY / "Dockerfile").read_text().replace("\\\n", " ")
+
+
+def test_dockerfile_runtime_image_is_non_root_with_only_the_services_extras():
+    text = _dockerfile()
+    assert re.search(r"^ARG BASE=docker\.io/library/python:3\.12-slim$", text, re.M)
+    assert dotenv()["T2H_BASE_IMAGE"] == "docker.io/library/python:3.12-slim"
+    runtime = re.split(r"^FROM ", text, flags=re.M)[-1]
+    assert runtime.startswith("python\n")  # the base again, with only the virtual environment copied in
+    assert re.search(r"^USER t2h$", runtime, re.M) and "useradd --system --uid 10001" in runtime
+    assert "--from=build /opt/t2h /opt/t2h" in runtime
+    extras = re.search(r"^ARG EXTRAS=(.*)$", text, re.M).group(1).split(",")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    optional = project["optional-dependencies"]
+    assert set(extras) <= set(optional) and not {"test", "plot", "sim-robot", "compose"} & set(extras)
+    # and no plotting, test or simulator package comes in by way of the extras it does install
+    reqs = " ".join(project["dependencies"] + [d for e in extras for d in optional[e]])
+    for absent in ("matplotlib", "pytest", "ruff", "franky-sim", "mujoco", "playwright"):
+        assert absent not in reqs, absent
+
+
+def test_dockerignore_sends_only_what_the_dockerfile_copies():
+    lines = [line.strip() for line in (ROOT / ".dockerignore").read_text().splitlines()
+             if line.strip() and not line.startswith("#")]
+    assert lines[0] == "*"  # everything out, then only what the image needs back in
+    included = {line[1:].rstrip("/") for line in lines if line.startswith("!")}
+    for must_stay_out in (".venv", ".git", "deploy/certs", "out", "build", "tests", "docs"):
+        assert not any(must_stay_out == i or must_stay_out.startswith(i + "/") for i in included), must_stay_out
+    sources = []
+    for m in re.finditer(r"^COPY (?!--from)(.+)$", _dockerfile(), re.M):
+        sources += m.group(1).split()[:-1]
+    assert sources
+    for src in sources:
+        src = src.rstrip("/")
+        assert any(src == i or src.startswith(i + "/") for i in included), f"COPY {src} is not in the build context"
+
+
+def test_podman_settings_are_the_ones_this_machine_needs():
+    conf = tomllib.loads((DEPLOY / "containers.conf").read_text())
+    assert conf["engine"]["runtime"] == "runc" and conf["engine"]["cgroup_manager"] == "cgroupfs"
+    assert conf["containers"]["default_ulimits"] == ["nofile=1024:1024", "nproc=1024:1024"]
+    assert conf["network"]["network_backend"] == "netavark"  # service names resolve (aardvark-dns)
 
 
 def _router_listen(spec: dict) -> list[str]:

@@ -132,6 +132,8 @@ class ServiceSettings(Frozen):
     instance: str = Field("", pattern=r"^[a-z0-9_]{0,64}$", description="instance id; default = service name")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
     health_rate_hz: float = Field(1.0, gt=0.0, le=100.0, description="health publication rate [Hz]")
+    health_file: str = Field("", max_length=4096, description="file rewritten at every health tick while the "
+                             "service runs and reaches its router, for container healthchecks ('' = none)")
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     clock: ClockConfig = Field(default_factory=ClockConfig)
 

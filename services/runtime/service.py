@@ -29,6 +29,7 @@ from t2h.schemas.messages import Header, Health
 
 from .clock import Clock, Ticker
 from .config import ServiceSettings, ZenohConfig, dump
+from .healthfile import HealthFile
 from .stats import Counters, LatencyWindow
 
 if TYPE_CHECKING:
@@ -222,6 +223,8 @@ class Service:
         self._threads: list[threading.Thread] = []
         self._started_wall = time.monotonic()
         self._last_decode_log = 0.0
+        self._health_file = HealthFile(settings.health_file)
+        self._health_file_failed = False
         self.error: BaseException | None = None
 
     # ---- declarations (call from setup) -------------------------------------------------------
@@ -331,6 +334,7 @@ class Service:
         return box["session"]
 
     def start(self) -> "Service":
+        self._health_file.clear()  # a predecessor's file (a restarted container) proves nothing
         if self.session is None:
             self.session = self._open_session()
         self.log.info("starting %s/%s with %s", self.name, self.instance, dump(self.settings))
@@ -361,9 +365,28 @@ class Service:
         period = 1.0 / self.settings.health_rate_hz
         while not self._stop.wait(self.clock.to_wall(period)):
             try:
-                self._health.put(self.health_message())
+                msg = self.health_message()
+                self._health.put(msg)
+                self._beat_health_file(msg)
             except Exception:  # never let health reporting kill the service
                 self.log.exception("health publication failed")
+
+    def _beat_health_file(self, msg: Health) -> None:
+        """Rewrite ``health_file`` (if set) while the loop thread runs and the session has a router:
+        what a container healthcheck reads instead of asking Zenoh (runtime/healthfile.py)."""
+        if not self._health_file:
+            return
+        loop = self._threads[0] if self._threads else None  # start() starts the loop thread first
+        routers = list(self.session.info.routers_zid()) if self.session is not None else []
+        if loop is None or not loop.is_alive() or not routers:
+            return
+        try:
+            self._health_file.beat({"service": msg.service, "instance": msg.instance, "state": msg.state,
+                                    "flags": msg.flags, "uptime_s": round(msg.uptime_s, 1), "router": str(routers[0])})
+        except OSError as exc:
+            if not self._health_file_failed:  # once: a full or read-only disk must not flood the log
+                self._health_file_failed = True
+                self.log.warning("cannot write the health file %s: %s", self._health_file.path, exc)
 
     def health_message(self) -> Health:
         counters = self.counters.snapshot()
@@ -422,6 +445,7 @@ class Service:
         if self._session_owned and self.session is not None:
             self.session.close()
             self.session = None
+        self._health_file.clear()
 
     def run_forever(self) -> int:
         """Run until SIGINT/SIGTERM or until the loop ends; returns the process exit code."""

@@ -13,6 +13,7 @@ import json
 import logging
 import signal
 import threading
+import time
 from typing import ClassVar
 
 import pydantic
@@ -21,6 +22,7 @@ from pydantic import Field
 
 from t2h.services.runtime.cli import parse_settings, settings_parser, setup_logging
 from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.healthfile import HealthFile
 from t2h.services.runtime.service import apply_credentials
 
 log = logging.getLogger("t2h.router")
@@ -117,9 +119,22 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     log.info("router %s listening on %s%s", session.zid(), ", ".join(r.listen),
              f", connected to {', '.join(r.connect)}" if r.connect else "")
+    health = HealthFile(settings.health_file)
+    health.clear()
+    t0 = time.monotonic()
     try:
-        stop.wait()
+        # the health file (container healthcheck) is rewritten while the Zenoh runtime answers
+        while not stop.wait(1.0 / settings.health_rate_hz):
+            if health:
+                routers = [str(z) for z in session.info.routers_zid()]
+                try:
+                    health.beat({"service": "router", "zid": str(session.zid()), "routers": routers,
+                                 "uptime_s": round(time.monotonic() - t0, 1)})
+                except OSError as exc:  # the router keeps routing; the healthcheck will say it
+                    log.warning("cannot write the health file %s: %s", health.path, exc)
+                    health = HealthFile("")
     finally:
+        health.clear()
         session.close()
     log.info("router stopped")
     return 0
