@@ -24,6 +24,9 @@ RUN python3 -c 'import sys, venv; assert sys.version_info >= (3, 11), sys.versio
 # A layer of its own keyed on the requirement list (not on pyproject.toml, which changes for entry
 # points and packages): a change of T2H's code or metadata does not download them again.
 FROM python AS requirements
+# the stages that stay behind as the engine's layer cache say so (`podman image prune --filter
+# label=t2h.build-cache` frees them)
+LABEL t2h.build-cache=true
 ARG EXTRAS=console,franky
 COPY pyproject.toml /tmp/t2h/pyproject.toml
 RUN python3 -c 'import sys, tomllib; p = tomllib.load(open(sys.argv[1], "rb"))["project"]; \
@@ -34,6 +37,7 @@ print("\n".join(p["dependencies"] + [d for e in extras for d in p["optional-depe
     /tmp/t2h/pyproject.toml "$EXTRAS" > /tmp/requirements.txt
 
 FROM python AS build
+LABEL t2h.build-cache=true
 ARG PIP_INDEX_URL
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PIP_PROGRESS_BAR=off
 COPY deploy/build-ca/ /tmp/build-ca/
@@ -56,10 +60,12 @@ RUN /opt/t2h/bin/pip install -q --no-deps --no-build-isolation /tmp/t2h \
 
 # ---- the runtime image ---------------------------------------------------------------------------
 FROM python
-# A user of its own (never root). /var/lib/t2h/state is where services keep state across restarts
-# ($XDG_STATE_HOME/t2h: the haptics calibration); compose mounts a volume there, which starts with
-# this folder's owner.
-RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/t2h --shell /usr/sbin/nologin t2h \
+# A user of its own (never root), uid and gid 10001: the secrets compose mounts (passwords, private
+# keys, mode 0640) belong to group 10001 on the host (deploy/compose.sh sees to it). /var/lib/t2h/state
+# is where services keep state across restarts ($XDG_STATE_HOME/t2h: the haptics calibration);
+# compose mounts a volume there, which starts with this folder's owner.
+RUN groupadd --system --gid 10001 t2h \
+    && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/t2h --shell /usr/sbin/nologin t2h \
     && mkdir -p /var/lib/t2h/state \
     && chown -R t2h:t2h /var/lib/t2h
 COPY --from=build /opt/t2h /opt/t2h

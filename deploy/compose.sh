@@ -20,8 +20,10 @@
 #                       profile operator (the Quest bridge)
 #   hardware            the same with DIGITs and a Panda: compose.yaml + compose.hardware.yaml, profile operator
 #   robot-site          the robot site of a remote operator: compose.yaml + compose.hardware.yaml
+#   sim-robot-site      the same, simulated: compose.yaml + compose.sim.yaml
 #   operator-site       the operator site: compose.wan.yaml
 # Environment: T2H_PROJECT (compose project name; default t2h, or t2h-operator for the operator site),
+# T2H_OVERLAYS (more compose files laid over the stack's, e.g. a site's own settings),
 # T2H_IMAGE, T2H_BASE_IMAGE, T2H_EXTRAS (the image's extras), BUILD_CA (a CA bundle pip trusts during
 # the build: deploy/build-ca/README.md), T2H_UP_TIMEOUT_S (180), and every variable of deploy/.env.
 set -eu
@@ -65,6 +67,31 @@ if [ "$ENGINE" = podman ]; then
     PODMAN_COMPOSE=$(find_podman_compose) || die "podman-compose is missing (pip install podman-compose)"
 fi
 
+# The containers run as uid/gid 10001 (deploy/Dockerfile); `t2h certs` makes the private files
+# 0600 for the user who ran it. Each file a container mounts is given to group 10001, mode 0640:
+# still the owner's, and readable in the containers, by no one else.
+CONTAINER_GID=10001
+share_secrets() {
+    certs="$here/certs"
+    [ -f "$certs/robot.password" ] || [ -f "$certs/operator.password" ] \
+        || die "no $certs: make them with: t2h certs --out deploy/certs --robot-host <this host> (docs/deployment.md)"
+    todo=""
+    for f in "$certs"/*.password "$certs"/*-key.pem "$certs"/*-users.txt; do
+        [ -f "$f" ] || continue
+        case "$f" in */ca-key.pem) continue ;; esac  # the CA's key never goes into a container
+        [ "$(stat -c '%g %a' "$f")" = "$CONTAINER_GID 640" ] || todo="$todo $f"
+    done
+    [ -n "$todo" ] || return 0
+    if [ "$(id -u)" = 0 ]; then
+        # shellcheck disable=SC2086
+        chgrp "$CONTAINER_GID" $todo && chmod 0640 $todo
+        say "secrets readable by the containers' group $CONTAINER_GID (mode 0640):$todo"
+    else
+        die "the containers (uid/gid $CONTAINER_GID) cannot read the secrets; once, as root:
+  sudo chgrp $CONTAINER_GID$todo && sudo chmod 0640$todo"
+    fi
+}
+
 image_exists() { "$ENGINE" image inspect "$1" >/dev/null 2>&1; }
 
 base() {
@@ -97,9 +124,11 @@ stack() {
         sim) FILES="-f $here/compose.yaml -f $here/compose.sim.yaml"; PROFILES="--profile operator"; PROJECT=t2h ;;
         hardware) FILES="-f $here/compose.yaml -f $here/compose.hardware.yaml"; PROFILES="--profile operator"; PROJECT=t2h ;;
         robot-site) FILES="-f $here/compose.yaml -f $here/compose.hardware.yaml"; PROFILES=""; PROJECT=t2h ;;
+        sim-robot-site) FILES="-f $here/compose.yaml -f $here/compose.sim.yaml"; PROFILES=""; PROJECT=t2h ;;
         operator-site) FILES="-f $here/compose.wan.yaml"; PROFILES=""; PROJECT=t2h-operator ;;
-        *) die "unknown stack ${1} (sim, hardware, robot-site, operator-site)" ;;
+        *) die "unknown stack ${1} (sim, hardware, robot-site, sim-robot-site, operator-site)" ;;
     esac
+    for f in ${T2H_OVERLAYS:-}; do FILES="$FILES -f $f"; done
     PROJECT=${T2H_PROJECT:-$PROJECT}
 }
 
@@ -113,11 +142,20 @@ containers() {
     "$ENGINE" ps -a --filter "label=com.docker.compose.project=$PROJECT" --format '{{.Names}}'
 }
 
-# 0 if the container is healthy. Docker runs the healthchecks itself; podman runs them from
-# systemd timers, so where there is no systemd (CI, a container) the check is run here.
+# 0 if the container is healthy (one without a healthcheck: running). Docker runs the healthchecks
+# itself; podman runs them from systemd timers, so where there is no systemd (CI, a container) the
+# check is run here.
 healthy() {
-    if [ "$ENGINE" = podman ]; then podman healthcheck run "$1" >/dev/null 2>&1
-    else [ "$(docker inspect --format '{{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}' "$1")" = healthy ]; fi
+    if [ "$ENGINE" = podman ]; then
+        out=$(podman healthcheck run "$1" 2>&1) && return 0
+        case "$out" in
+            *"no defined healthcheck"*) [ "$(podman inspect --format '{{.State.Running}}' "$1")" = true ] ;;
+            *) return 1 ;;
+        esac
+    else
+        s=$(docker inspect --format '{{if .State.Health}}{{.State.Health.Status}}{{else}}{{.State.Status}}{{end}}' "$1")
+        [ "$s" = healthy ] || [ "$s" = running ]
+    fi
 }
 
 wait_healthy() {
@@ -146,6 +184,7 @@ case "$cmd" in
     build) build ;;
     up)
         stack "${1:-sim}"
+        share_secrets
         build
         t0=$(date +%s)
         compose up -d --no-build >&2

@@ -1,0 +1,394 @@
+"""The compose stack under a real container engine, as a lab runs it (deploy/compose.sh, `make compose-up`).
+
+The engine is the one deploy/compose.sh picks: Docker Compose when a Docker daemon answers, else
+podman + podman-compose with deploy/containers.conf (CI: podman, runc, netavark, debootstrap and
+podman-compose, installed by `make test`). From a fresh clone of this repository:
+
+- the image builds (its base built from Debian's packages when no registry has one and no base is
+  here yet, reused when present), runs as a user of its own, and carries no test or plotting package;
+- the simulated stack (robot site + operator on one machine) comes up healthy, its healthcheck
+  costs a few ms of CPU (``t2h health`` ~0.4 s), and only loopback ports are published;
+- a Quest app speaking the real protocol (tests/quest_client.py) on the published port calibrates
+  (B), squeezes the simulated plum (trigger) and feels it;
+- the haptics container's process killed -> the restart policy brings it back, healthy, and the
+  feel returns;
+- compose-down leaves no container, network, volume (or podman pod) of the project behind;
+- the WAN pair: robot site and operator site as two compose projects on two networks, linked only
+  by a gateway that forwards the robot router's TLS port; the app at the operator site feels the
+  plum at the robot site, and a client on the operator network without credentials reaches nothing.
+
+Every container, network, volume and image is named after the run (tests/containers.py) and
+removed at the end, also when a test fails; the base image and the layer cache stay (warm runs).
+Figures (build, up, restart times, image size, healthcheck CPU) go to out/test_compose.json.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from t2h.schemas import keys
+from t2h.schemas.messages import CalibrationStatus, RobotState
+from t2h.services.runtime.config import ZenohConfig
+from t2h.services.runtime.service import open_session
+
+from .containers import LOCAL_BASE, Checkout, Engine, clean_env, run_id
+from .quest_client import QuestClient
+from .util import ROOT, Collector, commander_has_stream, free_port, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(1800)]  # a cold first build: the base and the image
+
+ROBOT = "panda"
+SITE_SERVICES = {"router", "sensor", "haptics", "autonomy", "commander", "console", "world"}
+#: What the host trusts, for pip inside the build (TLS-intercepting proxies: deploy/build-ca/README.md).
+HOST_CA = "/etc/ssl/certs/ca-certificates.crt"
+FIGURES: dict[str, object] = {}
+
+
+def _save_figures() -> None:
+    out = ROOT / "out"
+    out.mkdir(exist_ok=True)
+    (out / "test_compose.json").write_text(json.dumps(FIGURES, indent=1, sort_keys=True) + "\n")
+
+
+# ---- the run: engine, clone, image --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def engine() -> Engine:
+    return Engine.detect()
+
+
+@pytest.fixture(scope="module")
+def run() -> str:
+    return run_id()
+
+
+@pytest.fixture(scope="module")
+def checkout(tmp_path_factory) -> Checkout:
+    # robot-site: the name the operator site dials in the WAN pair (checked against the certificate)
+    return Checkout.make(tmp_path_factory.mktemp("clone") / "t2h", robot_hosts=["localhost", "robot-site"])
+
+
+@pytest.fixture(scope="module")
+def image(engine, run, checkout):
+    name = f"localhost/{run}:latest"
+    base_was_here = engine.exists("image", LOCAL_BASE) or engine.exists("image", "docker.io/library/python:3.12-slim")
+    env = clean_env(T2H_IMAGE=name, **({"BUILD_CA": HOST_CA} if os.path.exists(HOST_CA) else {}))
+    try:
+        r = checkout.compose_sh("build", env=env, timeout=1500)
+        FIGURES["build_s"] = round(r.elapsed_s, 1)
+        FIGURES["build_base_was_here"] = base_was_here
+        FIGURES["image_mb"] = round(int(engine.cli("image", "inspect", "--format", "{{.Size}}", name).stdout) / 1e6)
+        yield name
+    finally:
+        if engine.exists("image", name):
+            engine.cli("rmi", "-f", name, check=False)
+        _save_figures()
+
+
+def site_env(run: str, image: str, project: str, **extra: str) -> dict[str, str]:
+    """deploy/compose.sh's environment for one project: its name, the run's image, free ports, the
+    TLS port on loopback too (nothing of a test run listens beyond the host)."""
+    ports = {k: str(free_port()) for k in ("QUEST_PORT", "CONSOLE_PORT", "ZENOH_PORT", "ZENOH_TLS_PORT")}
+    return clean_env(T2H_IMAGE=image, T2H_PROJECT=project, ZENOH_TLS_HOST="127.0.0.1", T2H_UP_TIMEOUT_S="240",
+                     **ports, **extra)
+
+
+def observer(checkout: Checkout, env: dict[str, str]):
+    """A Zenoh session of the test at the robot site, through the router's port on the host's
+    loopback, as the operator (who may read the robot state and the calibration)."""
+    return open_session(ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{env['ZENOH_PORT']}"], user="operator",
+                                    password_file=str(checkout.certs / "operator.password")))
+
+
+def leftovers(engine: Engine, project: str) -> dict[str, list[str]]:
+    return {k: v for k, v in engine.project(project).items() if v}
+
+
+def down(engine: Engine, checkout: Checkout, stack: str, env: dict[str, str]) -> None:
+    """compose-down, then anything of the project still there removed by name (a failed run)."""
+    project = env["T2H_PROJECT"]
+    try:
+        checkout.compose_sh("down", stack, env=env, timeout=180)
+    finally:
+        left = engine.project(project)
+        for c in left["containers"]:
+            engine.cli("rm", "-f", c, check=False)
+        for p in left.get("pods", []):
+            engine.cli("pod", "rm", "-f", p, check=False)
+        for v in left["volumes"]:
+            engine.cli("volume", "rm", "-f", v, check=False)
+        for n in left["networks"]:
+            engine.cli("network", "rm", n, check=False)
+
+
+# ---- the app's side ---------------------------------------------------------------------------------
+
+
+class Loop:
+    """The test's view of one running loop: the Quest app on the bridge's published port and a Zenoh
+    observer at the robot site (robot state, calibration status)."""
+
+    def __init__(self, session, quest_port: int):
+        self.session = session
+        self.robot = Collector(session, keys.robot_state(ROBOT), RobotState)
+        self.calib = Collector(session, keys.calibration_status(ROBOT), CalibrationStatus)
+        self.app = QuestClient("127.0.0.1", quest_port).connect()
+        self.app.start_stream(72.0)
+        self.open_width_m: float | None = None
+
+    def close(self) -> None:
+        self.app.close()
+        for c in (self.robot, self.calib):
+            c.close()
+
+    def calibrated_since(self, t_ns: int) -> CalibrationStatus | None:
+        return next((m for m in reversed(self.calib.messages())
+                     if m.state == "calibrated" and m.header.stamp_ns >= t_ns), None)
+
+    def calibrate(self, timeout: float = 60) -> CalibrationStatus:
+        """B pressed until the haptics service starts a calibration (the commander relays it), then
+        released; the calibration's result."""
+        commander_has_stream(self.robot, timeout=timeout)
+        self.open_width_m = self.open_width_m or self.robot.last().gripper_width_m
+        t0 = time.time_ns()
+        self.app.set_inputs("right", upper=True)
+        wait_until(lambda: any(m.header.stamp_ns >= t0 and m.state in ("calibrating", "calibrated")
+                               for m in self.calib.messages()), timeout=timeout, what="the calibration to start")
+        self.app.set_inputs("right", upper=False)
+        return wait_until(lambda: self.calibrated_since(t0), timeout=timeout, what="the calibration's result")
+
+    def squeeze_and_feel(self, timeout: float = 60) -> float:
+        """Index trigger (close) held until the right controller vibrates (the plum between the
+        fingers), then the grip trigger (open) until the gripper is as open as it was; seconds from
+        the press to the vibration."""
+        t0 = time.monotonic()
+        self.app.set_inputs("right", index=1.0)
+        wait_until(lambda: [h for h in self.app.haptics("right") if h.t >= t0 and h.amplitude > 0.2],
+                   timeout=timeout, what="vibration on the right controller")
+        felt_s = time.monotonic() - t0
+        self.app.set_inputs("right", index=0.0, middle=1.0)
+        wait_until(lambda: self.robot.last().gripper_width_m >= self.open_width_m - 5e-4, timeout=timeout,
+                   what="the gripper open again")
+        self.app.set_inputs("right", middle=0.0)
+        return felt_s
+
+
+# ---- one machine: the simulated stack ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lab(engine, run, checkout, image):
+    env = site_env(run, image, f"{run}-lab")
+    t0 = time.monotonic()
+    try:
+        r = checkout.compose_sh("up", "sim", env=env, timeout=600)
+        FIGURES["lab_up_s"] = round(time.monotonic() - t0, 1)
+        yield {"env": env, "status": r.stdout}
+    finally:
+        down(engine, checkout, "sim", env)
+
+
+def containers_of(engine: Engine, project: str) -> dict[str, str]:
+    """service name -> container name"""
+    out = {}
+    for c in engine.project(project)["containers"]:
+        labels = engine.inspect(c)["Config"]["Labels"]
+        out[labels["com.docker.compose.service"]] = c
+    return out
+
+
+def test_image_builds_from_a_fresh_clone_non_root_without_test_or_plot_packages(engine, image):
+    info = engine.inspect(image)
+    assert info["Config"]["User"] == "t2h"
+    assert engine.exists("image", LOCAL_BASE) or engine.exists("image", "docker.io/library/python:3.12-slim")
+    probe = ("import importlib.util as u, os; print(os.getuid()); "
+             "print([m for m in ('pytest', 'matplotlib', 'ruff', 'yaml', 'cryptography', 'playwright', 'franky_sim', "
+             "'mujoco', 'pip', 'setuptools') if u.find_spec(m)]); "
+             "import t2h.services.console.service, t2h.services.sensor.service, franky, cv2; print('roles ok')")
+    r = engine.cli("run", "--rm", "--network", "none", "--entrypoint", "python3", image, "-c", probe)
+    uid, absent, ok = r.stdout.split("\n")[:3]
+    assert uid == "10001" and absent == "[]" and ok == "roles ok", r.stdout
+    # the one image, every role by its command
+    r = engine.cli("run", "--rm", "--network", "none", image, "--help")
+    for role in ("router", "sensor", "haptics", "autonomy", "commander", "quest-bridge", "world", "console"):
+        assert role in r.stdout
+
+
+def test_the_simulated_stack_comes_up_healthy_on_loopback_ports(engine, lab):
+    project = lab["env"]["T2H_PROJECT"]
+    names = containers_of(engine, project)
+    assert set(names) == SITE_SERVICES | {"quest-bridge"}
+    assert all(engine.healthy(c) for c in names.values())
+    for service, c in names.items():
+        for container_port, bindings in (engine.inspect(c)["NetworkSettings"]["Ports"] or {}).items():
+            for b in bindings or []:
+                assert b["HostIp"] == "127.0.0.1", f"{service} publishes {container_port} on {b['HostIp']}"
+    # the console's page through its published port
+    with urllib.request.urlopen(f"http://127.0.0.1:{lab['env']['CONSOLE_PORT']}/", timeout=10) as resp:
+        assert resp.status == 200 and "text/html" in resp.headers["Content-Type"]
+
+
+def test_a_healthcheck_costs_a_few_ms_of_cpu(engine, lab):
+    haptics = containers_of(engine, lab["env"]["T2H_PROJECT"])["haptics"]
+    measure = ("import resource, subprocess, sys\n"
+               "def cpu(cmd, n):\n"
+               "    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+               "    for _ in range(n):\n"
+               "        assert subprocess.run(cmd, capture_output=True).returncode == 0, cmd\n"
+               "    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+               "    return (r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime) / n * 1000\n"
+               "print(cpu(['t2h-healthcheck'], 20), cpu(['t2h', 'health', 'haptics', '--timeout', '3'], 2))\n")
+    check_ms, zenoh_ms = map(float, engine.cli("exec", haptics, "python3", "-c", measure).stdout.split())
+    FIGURES["healthcheck_cpu_ms"] = round(check_ms, 1)
+    FIGURES["t2h_health_cpu_ms"] = round(zenoh_ms)
+    assert check_ms < 50, f"a healthcheck costs {check_ms:.1f} ms of CPU"
+    assert check_ms < zenoh_ms / 10
+
+
+def test_the_quest_app_calibrates_squeezes_the_plum_and_feels_it(checkout, lab):
+    session = observer(checkout, lab["env"])
+    loop = None
+    try:
+        loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
+        status = loop.calibrate()
+        assert set(status.sensors) == {"left", "right"}
+        FIGURES["lab_felt_s"] = round(loop.squeeze_and_feel(), 2)
+    finally:
+        if loop is not None:
+            loop.close()
+        session.close()
+
+
+def test_a_killed_haptics_process_is_restarted_and_the_feel_returns(engine, checkout, lab):
+    haptics = containers_of(engine, lab["env"]["T2H_PROJECT"])["haptics"]
+    session = observer(checkout, lab["env"])
+    loop = None
+    try:
+        loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
+        loop.calibrate()
+        loop.squeeze_and_feel()
+        pid = engine.host_pid(haptics)
+        restarts = engine.inspect(haptics)["RestartCount"]
+        t_kill, t_kill_ns = time.monotonic(), time.time_ns()
+        os.kill(pid, signal.SIGKILL)  # the service crashes (a user's `stop`/`kill` would not be restarted)
+        wait_until(lambda: engine.host_pid(haptics) not in (0, pid), timeout=60, interval=0.2,
+                   what="the restart policy to start haptics again")
+        FIGURES["haptics_restarted_s"] = round(time.monotonic() - t_kill, 1)
+        assert engine.inspect(haptics)["RestartCount"] == restarts + 1
+        wait_until(lambda: engine.healthy(haptics), timeout=60, interval=0.5, what="haptics healthy again")
+        FIGURES["haptics_healthy_again_s"] = round(time.monotonic() - t_kill, 1)
+        # calibrated again: deploy/t2h.toml calibrates on start (the gripper is open)
+        wait_until(lambda: loop.calibrated_since(t_kill_ns), timeout=60, what="the restarted haptics calibrated")
+        loop.squeeze_and_feel()
+        FIGURES["kill_to_feel_s"] = round(time.monotonic() - t_kill, 1)
+    finally:
+        if loop is not None:
+            loop.close()
+        session.close()
+
+
+def test_compose_down_leaves_no_container_network_or_volume(engine, checkout, lab):
+    project = lab["env"]["T2H_PROJECT"]
+    before = leftovers(engine, project)
+    assert before["containers"] and before["networks"] and before["volumes"]  # what there is to remove
+    t0 = time.monotonic()
+    checkout.compose_sh("down", "sim", env=lab["env"], timeout=180)
+    FIGURES["lab_down_s"] = round(time.monotonic() - t0, 1)
+    assert leftovers(engine, project) == {}
+
+
+# ---- two sites: robot site and remote operator, linked only through the TLS port ----------------------
+
+
+def _overlay(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def test_wan_pair_feels_across_the_tls_link_and_refuses_the_unauthenticated(engine, run, checkout, image, tmp_path):
+    wan = f"{run}-wan"
+    robot_env = site_env(run, image, f"{run}-robot")
+    operator_env = site_env(run, image, f"{run}-operator", REMOTE_ROUTER="tls/robot-site:7448")
+    # The "internet": a network of its own, on which the robot site offers only a gateway that forwards
+    # its router's TLS port (as a site's firewall would), and the operator site's router dials it.
+    robot_overlay = _overlay(tmp_path / "robot-wan.yaml", f"""
+services:
+  wan-gateway:
+    image: {image}
+    restart: unless-stopped
+    command: ["wan-proxy", "--listen", "0.0.0.0:7448", "--target", "router:7448"]
+    networks:
+      default: {{}}
+      wan: {{aliases: [robot-site]}}
+networks:
+  wan: {{external: true, name: {wan}}}
+""")
+    operator_overlay = _overlay(tmp_path / "operator-wan.yaml", f"""
+services:
+  router:
+    networks: [default, wan]
+networks:
+  wan: {{external: true, name: {wan}}}
+""")
+    robot_env["T2H_OVERLAYS"] = str(robot_overlay)
+    operator_env["T2H_OVERLAYS"] = str(operator_overlay)
+    sites = (("operator-site", operator_env), ("sim-robot-site", robot_env))
+    engine.cli("network", "create", wan)
+    session = loop = None
+    try:
+        t0 = time.monotonic()
+        checkout.compose_sh("up", "sim-robot-site", env=robot_env, timeout=600)
+        checkout.compose_sh("up", "operator-site", env=operator_env, timeout=600)
+        FIGURES["wan_pair_up_s"] = round(time.monotonic() - t0, 1)
+        robot_c = containers_of(engine, robot_env["T2H_PROJECT"])
+        operator_c = containers_of(engine, operator_env["T2H_PROJECT"])
+        assert set(robot_c) == SITE_SERVICES | {"wan-gateway"} and set(operator_c) == {"router", "quest-bridge"}
+        on_wan = {c for c in (*robot_c.values(), *operator_c.values()) if wan in engine.inspect(c)["NetworkSettings"]["Networks"]}
+        assert on_wan == {robot_c["wan-gateway"], operator_c["router"]}
+
+        # the operator at the operator site calibrates, squeezes the plum at the robot site and feels it
+        session = observer(checkout, robot_env)
+        loop = Loop(session, int(operator_env["QUEST_PORT"]))
+        loop.calibrate()
+        FIGURES["wan_felt_s"] = round(loop.squeeze_and_feel(), 2)
+
+        operator_net = f"{operator_env['T2H_PROJECT']}_default"
+        robot_ip = engine.inspect(robot_c["router"])["NetworkSettings"]["Networks"][f"{robot_env['T2H_PROJECT']}_default"]["IPAddress"]
+
+        def probe(network: str, endpoint: str, credentials: bool = False) -> int:
+            """``t2h health --router`` from a container of its own on ``network``: 0 if a session opens."""
+            args = ["run", "--rm", "--name", f"{run}-probe-{free_port()}", "--network", network]
+            if credentials:
+                args += ["-e", "T2H_ZENOH__USER=operator", "-e", "T2H_ZENOH__PASSWORD_FILE=/etc/t2h/certs/operator.password",
+                         "-v", f"{checkout.certs / 'operator.password'}:/etc/t2h/certs/operator.password:ro"]
+            args += [image, "health", "--router", "--timeout", "3", "--set", f'zenoh.connect=["{endpoint}"]']
+            return engine.cli(*args, check=False, timeout=120).returncode
+
+        # the control: with the operator's password a client on the operator network opens a session
+        assert probe(operator_net, "tcp/router:7447", credentials=True) == 0
+        # without credentials, nothing: not the operator site's router, not the robot site by name or address
+        assert probe(operator_net, "tcp/router:7447") == 1
+        assert probe(operator_net, "tls/robot-site:7448") == 1
+        assert probe(operator_net, f"tcp/{robot_ip}:7447") == 1
+        assert probe(operator_net, f"tls/{robot_ip}:7448") == 1
+        # and on the "internet" the gateway offers the TLS port alone: no plain TCP to the robot site
+        assert probe(wan, "tcp/robot-site:7447", credentials=True) == 1
+    finally:
+        if loop is not None:
+            loop.close()
+        if session is not None:
+            session.close()
+        for stack, env in sites:
+            down(engine, checkout, stack, env)
+        engine.cli("network", "rm", wan, check=False)
+        _save_figures()
+    for _, env in sites:
+        assert leftovers(engine, env["T2H_PROJECT"]) == {}
+    assert not engine.exists("network", wan)
