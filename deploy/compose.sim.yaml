@@ -6,7 +6,16 @@ services:
   sensor:
     command: ["sensor", "--set", "sensor.default.driver=sim"]
   commander:
-    command: ["commander", "--set", "commander.backend=kinematic"]
+    # The kinematic robot starts where the grasp scene puts the gripper: open around ${SIM_OBJECT}
+    # (what `t2h up --sim` does), from the scene itself, so that any object of the nine works.
+    entrypoint: ["python3", "-c", "import json, os, sys; from t2h.services.sim import objects;
+      from t2h.services.sim.scene import make_scene;
+      s = make_scene('grasp').gripper_start(objects.get(sys.argv[1]));
+      os.execvp('t2h', ['t2h', 'commander', '--set', 'commander.backend=kinematic',
+      '--set', 'commander.kinematic.start_position_m=' + json.dumps(list(s.position_m)),
+      '--set', 'commander.kinematic.start_orientation_xyzw=' + json.dumps(list(s.orientation_xyzw)),
+      '--set', 'commander.kinematic.gripper_start_width_m=%.4f' % s.width_m, *sys.argv[2:]])"]
+    command: ["${SIM_OBJECT:-plum}"]
   world:
     image: ${T2H_IMAGE:-t2h:latest}
     build:

@@ -35,6 +35,8 @@ def clean_env(**extra: str) -> dict[str, str]:
     (which would change what the files say), plus ``extra``."""
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("T2H_", "COMPOSE_", "CONTAINERS_CONF", "DOCKER_")) or k == "T2H_ENGINE"}
+    # this interpreter's bin first: podman-compose is installed beside it (the compose extra)
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
     env.update(extra)
     return env
 

@@ -73,12 +73,20 @@ def merged(*names: str) -> dict:
     return out
 
 
-def print_config(command: list[str], environment: dict) -> subprocess.CompletedProcess:
+def print_config(command: list[str], environment: dict, entrypoint: list[str] | None = None
+                 ) -> subprocess.CompletedProcess:
+    """``t2h <command> --print-config`` as the container would run it (``entrypoint``: a
+    ``python3 -c CODE`` that execs ``t2h`` with its own arguments first, given the command's)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("T2H_")}
     env.update({k: str(v) for k, v in environment.items()})
     env["T2H_CONFIG"] = str(DEPLOY / "t2h.toml")
-    return subprocess.run([sys.executable, "-m", "t2h", *command, "--print-config"], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=60)
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])  # this venv's t2h
+    if entrypoint is not None:
+        assert entrypoint[:2] == ["python3", "-c"], entrypoint
+        argv = [sys.executable, "-c", entrypoint[2], *command, "--print-config"]
+    else:
+        argv = [sys.executable, "-m", "t2h", *command, "--print-config"]
+    return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
 
 
 @pytest.mark.parametrize("stack", STACKS, ids=lambda s: "+".join(s))
@@ -89,8 +97,9 @@ def test_every_container_command_is_valid(stack):
     assert expected <= set(services)
     for name, spec in services.items():
         command = spec["command"]
-        assert command[0] in COMMANDS, f"{name}: unknown t2h command {command[0]}"
-        r = print_config(command, spec.get("environment") or {})
+        if "entrypoint" not in spec:
+            assert command[0] in COMMANDS, f"{name}: unknown t2h command {command[0]}"
+        r = print_config(command, spec.get("environment") or {}, spec.get("entrypoint"))
         assert r.returncode == 0, f"{name}: {' '.join(command)}\n{r.stderr}"
         cfg = json.loads(r.stdout)
         assert cfg["health_file"] == "/tmp/t2h-health", f"{name}: its healthcheck reads that file"
@@ -100,6 +109,23 @@ def test_every_container_command_is_valid(stack):
             assert cfg["zenoh"]["connect"] == [f"tcp/127.0.0.1:{dotenv()['ZENOH_PORT']}"], name
         else:
             assert cfg["zenoh"]["connect"] == ["tcp/router:7447"], f"{name} does not reach the router"
+
+
+def test_sim_commander_starts_open_around_the_sim_object():
+    """What `t2h up --sim` does: the kinematic robot starts where the grasp scene puts the gripper."""
+    from t2h.services.sim import objects
+    from t2h.services.sim.scene import make_scene
+
+    spec = merged("compose.yaml", "compose.sim.yaml")["commander"]
+    for obj in ("plum", "grape"):  # .env's object, and another one: SIM_OBJECT is all it takes
+        r = print_config([obj], spec["environment"], spec["entrypoint"])
+        assert r.returncode == 0, r.stderr
+        cfg = json.loads(r.stdout)["commander"]
+        start = make_scene("grasp").gripper_start(objects.get(obj))
+        assert cfg["backend"] == "kinematic"
+        assert cfg["kinematic"]["start_position_m"] == pytest.approx(list(start.position_m))
+        assert cfg["kinematic"]["gripper_start_width_m"] == pytest.approx(start.width_m, abs=1e-4)
+    assert spec["command"] == [dotenv()["SIM_OBJECT"]]
 
 
 @pytest.mark.parametrize("stack", STACKS, ids=lambda s: "+".join(s))
@@ -132,7 +158,7 @@ def test_ports_come_from_dotenv():
 
 
 #: What the compose files may use: the keys Docker Compose and podman-compose both implement.
-PORTABLE_SERVICE_KEYS = {"image", "build", "command", "environment", "volumes", "ports", "healthcheck", "restart",
+PORTABLE_SERVICE_KEYS = {"image", "build", "command", "entrypoint", "environment", "volumes", "ports", "healthcheck", "restart",
                          "stop_signal", "stop_grace_period", "depends_on", "profiles", "devices", "group_add",
                          "network_mode", "cap_add", "ulimits", "networks"}
 PORTABLE_TOP_KEYS = {"name", "services", "volumes", "networks"}
