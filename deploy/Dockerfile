@@ -66,8 +66,8 @@ FROM python
 # compose mounts a volume there, which starts with this folder's owner.
 RUN groupadd --system --gid 10001 t2h \
     && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/t2h --shell /usr/sbin/nologin t2h \
-    && mkdir -p /var/lib/t2h/state \
-    && chown -R t2h:t2h /var/lib/t2h
+    && mkdir -p /var/lib/t2h/state /run/t2h \
+    && chown -R t2h:t2h /var/lib/t2h /run/t2h
 COPY --from=build /opt/t2h /opt/t2h
 COPY deploy/t2h.toml /etc/t2h/t2h.toml
 COPY deploy/healthcheck.sh /usr/local/bin/t2h-healthcheck

@@ -102,7 +102,7 @@ def test_every_container_command_is_valid(stack):
         r = print_config(command, spec.get("environment") or {}, spec.get("entrypoint"))
         assert r.returncode == 0, f"{name}: {' '.join(command)}\n{r.stderr}"
         cfg = json.loads(r.stdout)
-        assert cfg["health_file"] == "/tmp/t2h-health", f"{name}: its healthcheck reads that file"
+        assert cfg["health_file"] == "/run/t2h/health", f"{name}: its healthcheck reads that file"
         if name == "router":
             assert cfg["router"]["listen"] and cfg["router"]["listen"][0].endswith(":7447")
         elif spec.get("network_mode") == "host":  # outside compose's network: the host's published port
@@ -140,7 +140,8 @@ def test_every_service_runs_the_one_image_with_a_healthcheck_and_a_restart_polic
         assert hc["test"] == ["CMD", "t2h-healthcheck"], name
         # the file is rewritten at 1 Hz and is stale after 3 s: a check every 5 s, 3 misses = 15 s
         assert hc["interval"] == "5s" and hc["retries"] == 3, name
-        assert spec["environment"]["T2H_HEALTH_FILE"] == "/tmp/t2h-health", name
+        assert spec["environment"]["T2H_HEALTH_FILE"] == "/run/t2h/health", name
+        assert spec["tmpfs"] == ["/run/t2h"], name  # emptied at every start of the container
 
 
 def test_ports_come_from_dotenv():
@@ -159,7 +160,7 @@ def test_ports_come_from_dotenv():
 
 #: What the compose files may use: the keys Docker Compose and podman-compose both implement.
 PORTABLE_SERVICE_KEYS = {"image", "build", "command", "entrypoint", "environment", "volumes", "ports", "healthcheck", "restart",
-                         "stop_signal", "stop_grace_period", "depends_on", "profiles", "devices", "group_add",
+                         "stop_signal", "stop_grace_period", "tmpfs", "depends_on", "profiles", "devices", "group_add",
                          "network_mode", "cap_add", "ulimits", "networks"}
 PORTABLE_TOP_KEYS = {"name", "services", "volumes", "networks"}
 PORTABLE_HEALTHCHECK_KEYS = {"test", "interval", "timeout", "retries", "start_period"}
