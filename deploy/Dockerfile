@@ -60,14 +60,16 @@ RUN /opt/t2h/bin/pip install -q --no-deps --no-build-isolation /tmp/t2h \
 
 # ---- the runtime image ---------------------------------------------------------------------------
 FROM python
+# (No /run/t2h here: compose mounts a tmpfs there for the health file, which the engines make
+# world-writable with the sticky bit only where the image has no such folder.)
 # A user of its own (never root), uid and gid 10001: the secrets compose mounts (passwords, private
 # keys, mode 0640) belong to group 10001 on the host (deploy/compose.sh sees to it). /var/lib/t2h/state
 # is where services keep state across restarts ($XDG_STATE_HOME/t2h: the haptics calibration);
 # compose mounts a volume there, which starts with this folder's owner.
 RUN groupadd --system --gid 10001 t2h \
     && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/t2h --shell /usr/sbin/nologin t2h \
-    && mkdir -p /var/lib/t2h/state /run/t2h \
-    && chown -R t2h:t2h /var/lib/t2h /run/t2h
+    && mkdir -p /var/lib/t2h/state \
+    && chown -R t2h:t2h /var/lib/t2h
 COPY --from=build /opt/t2h /opt/t2h
 COPY deploy/t2h.toml /etc/t2h/t2h.toml
 COPY deploy/healthcheck.sh /usr/local/bin/t2h-healthcheck
