@@ -60,8 +60,6 @@ RUN /opt/t2h/bin/pip install -q --no-deps --no-build-isolation /tmp/t2h \
 
 # ---- the runtime image ---------------------------------------------------------------------------
 FROM python
-# (No /run/t2h here: compose mounts a tmpfs there for the health file, which the engines make
-# world-writable with the sticky bit only where the image has no such folder.)
 # A user of its own (never root), uid and gid 10001: the secrets compose mounts (passwords, private
 # keys, mode 0640) belong to group 10001 on the host (deploy/compose.sh sees to it). /var/lib/t2h/state
 # is where services keep state across restarts ($XDG_STATE_HOME/t2h: the haptics calibration);

@@ -32,7 +32,7 @@ services:
       T2H_ZENOH__CONNECT: '["tcp/127.0.0.1:${ZENOH_PORT:-7447}"]'
       T2H_ZENOH__USER: robot
       T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/robot.password
-      T2H_HEALTH_FILE: /run/t2h/health
+      T2H_HEALTH_FILE: /tmp/t2h-health
     cap_add: [SYS_NICE]
     ulimits:
       rtprio: 99

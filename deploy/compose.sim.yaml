@@ -26,14 +26,13 @@ services:
     restart: unless-stopped
     stop_signal: SIGTERM
     stop_grace_period: 10s
-    tmpfs: [/run/t2h]
     command: ["world", "--set", 'world.object="${SIM_OBJECT:-plum}"', "--set", 'world.scene="grasp"']
     environment:
       T2H_ROBOT: ${T2H_ROBOT:-panda}
       T2H_ZENOH__CONNECT: '["tcp/router:7447"]'
       T2H_ZENOH__USER: robot
       T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/robot.password
-      T2H_HEALTH_FILE: /run/t2h/health
+      T2H_HEALTH_FILE: /tmp/t2h-health
     volumes:
       - ./certs/robot.password:/etc/t2h/certs/robot.password:ro
     healthcheck:

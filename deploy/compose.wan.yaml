@@ -14,7 +14,7 @@ x-operator-env: &operator-env
   T2H_ZENOH__CONNECT: '["tcp/router:7447"]'
   T2H_ZENOH__USER: operator
   T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/operator.password
-  T2H_HEALTH_FILE: /run/t2h/health
+  T2H_HEALTH_FILE: /tmp/t2h-health
 
 x-service: &service
   image: ${T2H_IMAGE:-t2h:latest}
@@ -26,7 +26,6 @@ x-service: &service
   restart: unless-stopped
   stop_signal: SIGTERM
   stop_grace_period: 10s
-  tmpfs: [/run/t2h]
   environment: *operator-env
   healthcheck: &health
     test: ["CMD", "t2h-healthcheck"]

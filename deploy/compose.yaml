@@ -21,8 +21,8 @@ x-robot-env: &robot-env
   T2H_ZENOH__USER: robot
   T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/robot.password
   # rewritten every second while the service runs and reaches the router: the healthcheck reads its age
-  # (on a tmpfs, new at every start: a restarted container is not healthy on its predecessor's file)
-  T2H_HEALTH_FILE: /run/t2h/health
+  # (and says which start of the container wrote it: never healthy on a predecessor's file)
+  T2H_HEALTH_FILE: /tmp/t2h-health
 
 x-service: &service
   image: ${T2H_IMAGE:-t2h:latest}
@@ -34,7 +34,6 @@ x-service: &service
   restart: unless-stopped
   stop_signal: SIGTERM
   stop_grace_period: 10s
-  tmpfs: [/run/t2h]
   environment: *robot-env
   # each container gets only the secret it logs in with (never the CA key)
   volumes:

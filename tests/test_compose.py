@@ -285,8 +285,8 @@ def test_a_killed_haptics_process_is_restarted_and_the_feel_returns(engine, chec
         assert engine.inspect(haptics)["RestartCount"] == restarts + 1
         wait_until(lambda: engine.healthy(haptics), timeout=60, interval=0.5, what="haptics healthy again")
         FIGURES["haptics_healthy_again_s"] = round(time.monotonic() - t_kill, 1)
-        # healthy on the new process's own file (the old one went with the container's tmpfs)
-        health = json.loads(engine.cli("exec", haptics, "cat", "/run/t2h/health").stdout)
+        # healthy on the new process's own file (the healthcheck refuses one of an earlier start)
+        health = json.loads(engine.cli("exec", haptics, "cat", "/tmp/t2h-health").stdout.splitlines()[1])
         assert health["service"] == "haptics" and health["uptime_s"] < time.monotonic() - t_kill
         # calibrated again: deploy/t2h.toml calibrates on start (the gripper is open)
         wait_until(lambda: loop.calibrated_since(t_kill_ns), timeout=60, what="the restarted haptics calibrated")

@@ -102,7 +102,7 @@ def test_every_container_command_is_valid(stack):
         r = print_config(command, spec.get("environment") or {}, spec.get("entrypoint"))
         assert r.returncode == 0, f"{name}: {' '.join(command)}\n{r.stderr}"
         cfg = json.loads(r.stdout)
-        assert cfg["health_file"] == "/run/t2h/health", f"{name}: its healthcheck reads that file"
+        assert cfg["health_file"] == "/tmp/t2h-health", f"{name}: its healthcheck reads that file"
         if name == "router":
             assert cfg["router"]["listen"] and cfg["router"]["listen"][0].endswith(":7447")
         elif spec.get("network_mode") == "host":  # outside compose's network: the host's published port
@@ -140,8 +140,7 @@ def test_every_service_runs_the_one_image_with_a_healthcheck_and_a_restart_polic
         assert hc["test"] == ["CMD", "t2h-healthcheck"], name
         # the file is rewritten at 1 Hz and is stale after 3 s: a check every 5 s, 3 misses = 15 s
         assert hc["interval"] == "5s" and hc["retries"] == 3, name
-        assert spec["environment"]["T2H_HEALTH_FILE"] == "/run/t2h/health", name
-        assert spec["tmpfs"] == ["/run/t2h"], name  # emptied at every start of the container
+        assert spec["environment"]["T2H_HEALTH_FILE"] == "/tmp/t2h-health", name
 
 
 def test_ports_come_from_dotenv():
@@ -160,7 +159,7 @@ def test_ports_come_from_dotenv():
 
 #: What the compose files may use: the keys Docker Compose and podman-compose both implement.
 PORTABLE_SERVICE_KEYS = {"image", "build", "command", "entrypoint", "environment", "volumes", "ports", "healthcheck", "restart",
-                         "stop_signal", "stop_grace_period", "tmpfs", "depends_on", "profiles", "devices", "group_add",
+                         "stop_signal", "stop_grace_period", "depends_on", "profiles", "devices", "group_add",
                          "network_mode", "cap_add", "ulimits", "networks"}
 PORTABLE_TOP_KEYS = {"name", "services", "volumes", "networks"}
 PORTABLE_HEALTHCHECK_KEYS = {"test", "interval", "timeout", "retries", "start_period"}
@@ -426,3 +425,69 @@ def test_shared_config_is_valid_for_every_service():
     for command in ("router", "sensor", "haptics", "autonomy", "commander", "quest-bridge"):
         r = print_config([command], {})
         assert r.returncode == 0, f"{command}: {r.stderr}"
+
+
+# ---- the healthcheck: a file the service rewrites, read by deploy/healthcheck.sh (no engine) -------------
+
+
+def healthcheck(path: Path, max_age_s: int = 3) -> subprocess.CompletedProcess:
+    return subprocess.run(["sh", str(DEPLOY / "healthcheck.sh"), str(path), str(max_age_s)], capture_output=True,
+                          text=True, timeout=30)
+
+
+def test_healthcheck_accepts_a_fresh_file_of_this_start_only(tmp_path):
+    from t2h.services.runtime.healthfile import HealthFile
+
+    f = tmp_path / "health"
+    assert healthcheck(f).returncode == 1  # none yet
+    hf = HealthFile(str(f))
+    hf.beat({"service": "haptics", "state": "ok"})
+    ok = healthcheck(f)
+    assert ok.returncode == 0, ok.stdout
+    assert json.loads(ok.stdout)["service"] == "haptics"
+    born, wrote = f.read_text().splitlines()[0].split()
+    # written by an earlier start of the container (another PID 1): refused, however young
+    f.write_text(f"{int(born) + 1} {wrote}\n{{}}\n")
+    assert healthcheck(f).returncode == 1
+    f.write_text(f"{born} {float(wrote) - 10:.3f}\n{{}}\n")  # too old
+    stale = healthcheck(f)
+    assert stale.returncode == 1 and "old" in stale.stdout
+    hf.clear()
+    assert not f.exists() and healthcheck(f).returncode == 1
+
+
+@pytest.mark.integration
+def test_a_service_writes_its_health_file_while_it_reaches_its_router(make_settings, tmp_path):
+    """What the compose healthchecks read: rewritten at each health tick, gone when the service stops."""
+    from t2h.services.haptics.config import HapticsSettings
+    from t2h.services.haptics.service import HapticsService
+
+    from .util import wait_until
+
+    f = tmp_path / "health"
+    f.write_text("0 0\n{}\n")  # a predecessor's file: removed at start
+    svc = HapticsService(make_settings(HapticsSettings, f'health_file="{f}"', "health_rate_hz=5")).start()
+    try:
+        wait_until(lambda: healthcheck(f).returncode == 0, timeout=10, what="a fresh health file")
+        record = json.loads(healthcheck(f).stdout)
+        assert record["service"] == "haptics" and record["router"]
+        first = f.read_text()
+        wait_until(lambda: f.read_text() != first, timeout=5, what="the file rewritten at the next tick")
+    finally:
+        svc.stop()
+    assert not f.exists()
+
+
+def test_healthcheck_costs_a_few_ms_of_cpu(tmp_path):
+    import resource
+
+    from t2h.services.runtime.healthfile import HealthFile
+
+    f = tmp_path / "health"
+    HealthFile(str(f)).beat({"service": "x"})
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    for _ in range(20):
+        assert healthcheck(f).returncode == 0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_ms = (r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime) / 20 * 1000
+    assert cpu_ms < 50, f"{cpu_ms:.1f} ms of CPU per check"
