@@ -36,7 +36,10 @@ assert not unknown, f"unknown extras {unknown}"; \
 print("\n".join(p["dependencies"] + [d for e in extras for d in p["optional-dependencies"][e]]))' \
     /tmp/t2h/pyproject.toml "$EXTRAS" > /tmp/requirements.txt
 
-FROM python AS build
+# The dependencies in a virtual environment of their own: the image's big layer, rebuilt only when
+# the requirement list changes. T2H itself goes beside it (/opt/t2h-app, found through a .pth
+# file), so that a change of T2H's code makes a layer of a few MB, not a copy of the whole venv.
+FROM python AS deps
 LABEL t2h.build-cache=true
 ARG PIP_INDEX_URL
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 PIP_PROGRESS_BAR=off
@@ -47,15 +50,20 @@ RUN set -eu; \
     cat /tmp/build-ca/*.pem /tmp/build-ca/*.crt > /tmp/build-ca.bundle 2>/dev/null || true; \
     if [ -s /tmp/build-ca.bundle ]; then export PIP_CERT=/tmp/build-ca.bundle; fi; \
     python3 -m venv /opt/t2h; \
-    /opt/t2h/bin/pip install -q -r /tmp/requirements.txt 'setuptools>=77'
+    /opt/t2h/bin/pip install -q -r /tmp/requirements.txt 'setuptools>=77'; \
+    echo /opt/t2h-app > "$(/opt/t2h/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/t2h-app.pth"
+
+# what runs: the same environment without pip and setuptools
+FROM deps AS venv
+RUN /opt/t2h/bin/pip uninstall -q -y setuptools pip
+
+FROM deps AS build
 COPY pyproject.toml README.md LICENSE /tmp/t2h/
 COPY t2h /tmp/t2h/t2h
 COPY schemas /tmp/t2h/schemas
 COPY services /tmp/t2h/services
 COPY bench /tmp/t2h/bench
-# pip and setuptools are not needed to run: they stay out of the runtime image
-RUN /opt/t2h/bin/pip install -q --no-deps --no-build-isolation /tmp/t2h \
-    && /opt/t2h/bin/pip uninstall -q -y setuptools pip \
+RUN /opt/t2h/bin/pip install -q --no-deps --no-build-isolation --target /opt/t2h-app /tmp/t2h \
     && /opt/t2h/bin/python -c 'import t2h.services.cli'
 
 # ---- the runtime image ---------------------------------------------------------------------------
@@ -68,15 +76,17 @@ RUN groupadd --system --gid 10001 t2h \
     && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/t2h --shell /usr/sbin/nologin t2h \
     && mkdir -p /var/lib/t2h/state \
     && chown -R t2h:t2h /var/lib/t2h
-COPY --from=build /opt/t2h /opt/t2h
+COPY --from=venv /opt/t2h /opt/t2h
 COPY deploy/t2h.toml /etc/t2h/t2h.toml
 COPY deploy/healthcheck.sh /usr/local/bin/t2h-healthcheck
 RUN chmod 0755 /usr/local/bin/t2h-healthcheck
-ENV PATH=/opt/t2h/bin:$PATH \
+ENV PATH=/opt/t2h-app/bin:/opt/t2h/bin:$PATH \
     T2H_CONFIG=/etc/t2h/t2h.toml \
     XDG_STATE_HOME=/var/lib/t2h/state \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1
+# last: the one layer a change of T2H's code rebuilds
+COPY --from=build /opt/t2h-app /opt/t2h-app
 USER t2h
 WORKDIR /var/lib/t2h
 ENTRYPOINT ["t2h"]

@@ -164,19 +164,41 @@ class Loop:
         self.app.set_inputs("right", upper=False)
         return wait_until(lambda: self.calibrated_since(t0), timeout=timeout, what="the calibration's result")
 
+    def _hold(self, trigger: str, done, timeout: float, what: str):
+        """Hold a trigger until ``done()``. A loaded machine can trip the commander's watchdog
+        (100 ms without controller state); a held control then counts only after a release, so
+        a gripper that stopped moving for a second is let go and pressed again, as a person would."""
+        self.app.set_inputs("right", **{trigger: 1.0})
+        seen = {"width": None, "since": time.monotonic()}
+
+        def check():
+            if v := done():
+                return v
+            r = self.robot.last()
+            if r is not None and (seen["width"] is None or abs(r.gripper_width_m - seen["width"]) > 1e-4):
+                seen["width"], seen["since"] = r.gripper_width_m, time.monotonic()
+            elif r is not None and (r.mode == "watchdog" or time.monotonic() - seen["since"] > 1.0):
+                self.app.set_inputs("right", **{trigger: 0.0})
+                time.sleep(0.2)
+                self.app.set_inputs("right", **{trigger: 1.0})
+                seen["since"] = time.monotonic()
+            return None
+
+        try:
+            return wait_until(check, timeout=timeout, interval=0.05, what=what)
+        finally:
+            self.app.set_inputs("right", **{trigger: 0.0})
+
     def squeeze_and_feel(self, timeout: float = 60) -> float:
         """Index trigger (close) held until the right controller vibrates (the plum between the
         fingers), then the grip trigger (open) until the gripper is as open as it was; seconds from
         the press to the vibration."""
         t0 = time.monotonic()
-        self.app.set_inputs("right", index=1.0)
-        wait_until(lambda: [h for h in self.app.haptics("right") if h.t >= t0 and h.amplitude > 0.2],
-                   timeout=timeout, what="vibration on the right controller")
+        self._hold("index", lambda: [h for h in self.app.haptics("right") if h.t >= t0 and h.amplitude > 0.2],
+                   timeout, "vibration on the right controller")
         felt_s = time.monotonic() - t0
-        self.app.set_inputs("right", index=0.0, middle=1.0)
-        wait_until(lambda: self.robot.last().gripper_width_m >= self.open_width_m - 5e-4, timeout=timeout,
-                   what="the gripper open again")
-        self.app.set_inputs("right", middle=0.0)
+        self._hold("middle", lambda: self.robot.last().gripper_width_m >= self.open_width_m - 5e-4, timeout,
+                   "the gripper open again")
         return felt_s
 
 

@@ -241,7 +241,7 @@ def test_dockerfile_runtime_image_is_non_root_with_only_the_services_extras():
     runtime = re.split(r"^FROM ", text, flags=re.M)[-1]
     assert runtime.startswith("python\n")  # the base again, with only the virtual environment copied in
     assert re.search(r"^USER t2h$", runtime, re.M) and "useradd --system --uid 10001" in runtime
-    assert "--from=build /opt/t2h /opt/t2h" in runtime
+    assert "--from=venv /opt/t2h /opt/t2h" in runtime and "--from=build /opt/t2h-app /opt/t2h-app" in runtime
     extras = re.search(r"^ARG EXTRAS=(.*)$", text, re.M).group(1).split(",")
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     optional = project["optional-dependencies"]
