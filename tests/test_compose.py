@@ -354,6 +354,7 @@ services:
       default: {{}}
       wan: {{aliases: [robot-site]}}
 networks:
+  default: {{}}
   wan: {{external: true, name: {wan}}}
 """)
     operator_overlay = _overlay(tmp_path / "operator-wan.yaml", f"""
@@ -361,6 +362,7 @@ services:
   router:
     networks: [default, wan]
 networks:
+  default: {{}}
   wan: {{external: true, name: {wan}}}
 """)
     robot_env["T2H_OVERLAYS"] = str(robot_overlay)
