@@ -9,7 +9,7 @@ DEMO_STAMP := $(VENV)/.t2h-demo
 TEST_STAMP := $(VENV)/.t2h-test
 COMPOSE_STAMP := $(VENV)/.t2h-compose
 
-.PHONY: demo test lint bench venv clean docs toxiproxy compose-up compose-down base-image
+.PHONY: demo test lint bench venv clean docs toxiproxy compose-config compose-up compose-down base-image
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
 # may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests;
@@ -19,6 +19,10 @@ TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium podman runc netavark aardv
 # Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
 # fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
 TOXIPROXY := github.com/Shopify/toxiproxy/v2/cmd/server@v2.11.0
+# tests/composeconfig: `docker compose config` from compose-go, the library Docker Compose reads its
+# files with (its Go modules from the module proxy), built into $(BIN); tests/test_deploy.py checks
+# every stack with it where no Docker is.
+COMPOSE_CONFIG := $(BIN)/compose-config
 
 $(BIN)/python:
 	@echo "[setup] creating $(VENV) (Python: $$($(PYTHON) --version 2>&1))"
@@ -58,7 +62,14 @@ toxiproxy:
 	  else echo "warning: Go is missing: tests/test_sites.py needs Toxiproxy (go install $(TOXIPROXY))"; fi; \
 	fi
 
-test: lint toxiproxy
+$(COMPOSE_CONFIG): tests/composeconfig/main.go tests/composeconfig/go.mod tests/composeconfig/go.sum | $(BIN)/python
+	@if command -v go >/dev/null; then echo "[setup] building tests/composeconfig (compose-go) into $(BIN)"; \
+	  go -C tests/composeconfig build -buildvcs=false -o $(abspath $@) .; \
+	else echo "warning: Go is missing: tests/test_deploy.py needs tests/composeconfig (go build)"; fi
+
+compose-config: $(COMPOSE_CONFIG)
+
+test: lint toxiproxy compose-config
 	$(BIN)/python -m pytest
 
 # ---- containers: the simulated stack (robot site + operator on this machine), deploy/compose.sh ----

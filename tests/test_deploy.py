@@ -1,7 +1,8 @@
 """deploy/: the compose files, the image and the shared config, checked as files (fast, no engine).
 
 The compose files are read the way compose reads them (YAML, anchors and merge keys,
-${VAR:-default} from deploy/.env; podman-compose's own `config` must agree) and every container's
+${VAR:-default} from deploy/.env; podman-compose's own `config` and Docker Compose's loader,
+compose-go through tests/composeconfig, must agree) and every container's
 command is run as ``t2h <command> --print-config`` with the container's environment and
 deploy/t2h.toml: a typo in a key, an option or a service name fails here instead of on the lab
 machine. The files use only what Docker Compose and podman-compose both implement; every service
@@ -196,6 +197,36 @@ def test_podman_compose_reads_every_stack_as_these_tests_do():
             assert got[svc]["command"] == spec["command"], (stack, svc)
             assert got[svc]["image"] == spec["image"], (stack, svc)
             assert got[svc]["healthcheck"]["test"] == spec["healthcheck"]["test"], (stack, svc)
+
+
+def test_docker_compose_reads_every_stack_as_these_tests_do():
+    """Docker Compose's own reading of each stack, with no Docker here: tests/composeconfig prints
+    what `docker compose config` does, made by compose-go (the library Docker Compose loads files
+    with; `make test` builds it): deploy/.env, the Compose Specification's schema (an unknown or
+    misspelt key fails), the overlays merged, profiles, and the model's consistency."""
+    tool = Path(sys.executable).parent / "compose-config"
+    assert tool.exists(), "tests/composeconfig is not built (make compose-config)"
+    env = {k: v for k, v in os.environ.items() if k not in dotenv() and not k.startswith(("T2H_", "COMPOSE_"))}
+    for stack in STACKS:
+        r = subprocess.run([str(tool), "-profile", "operator", *stack], cwd=DEPLOY, capture_output=True, text=True,
+                           timeout=60, env=env)
+        assert r.returncode == 0, f"{stack}: {r.stderr}"
+        assert "level=warning" not in r.stderr, f"{stack}: {r.stderr}"  # e.g. a variable without a value
+        got = json.loads(r.stdout)["services"]
+        want = merged(*stack)
+        assert set(got) == set(want), stack
+        for svc, spec in want.items():
+            for key in ("command", "entrypoint", "image", "restart", "devices"):
+                g = got[svc].get(key)
+                if key == "devices" and g:
+                    g = [f"{d['source']}:{d['target']}" for d in g]
+                assert g == spec.get(key), (stack, svc, key)
+            assert got[svc]["healthcheck"]["test"] == spec["healthcheck"]["test"], (stack, svc)
+            assert got[svc]["build"]["dockerfile"] == "deploy/Dockerfile", (stack, svc)
+            assert got[svc]["build"]["context"] == str(ROOT), (stack, svc)
+            # every published port as Docker reads it: on loopback, but for the router's TLS port
+            for port in got[svc].get("ports") or []:
+                assert port["host_ip"] == "127.0.0.1" or (svc, port["target"]) == ("router", 7448), (stack, svc, port)
 
 
 def test_hardware_overlay_passes_each_digit_by_its_serial_name():
