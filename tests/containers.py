@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import subprocess
 import sys
@@ -77,12 +78,17 @@ class Engine:
         return int(self.cli("inspect", "--format", "{{.State.Pid}}", container).stdout.strip())
 
     def healthy(self, container: str) -> bool:
-        """Docker runs the healthchecks itself; podman from systemd timers, which a host without
-        systemd (CI) has not, so there the check is run once here (what deploy/compose.sh does)."""
+        """Healthy, or running if it has no healthcheck (what deploy/compose.sh waits for). Docker
+        runs the healthchecks itself; podman from systemd timers, which a host without systemd (CI)
+        has not, so there the check is run once here."""
         if self.name == "podman":
-            return self.cli("healthcheck", "run", container, check=False, timeout=60).returncode == 0
-        r = self.cli("inspect", "--format", "{{if .State.Health}}{{.State.Health.Status}}{{end}}", container, check=False)
-        return r.stdout.strip() == "healthy"
+            r = self.cli("healthcheck", "run", container, check=False, timeout=60)
+            if "no defined healthcheck" in r.stdout + r.stderr:
+                return self.cli("inspect", "--format", "{{.State.Running}}", container).stdout.strip() == "true"
+            return r.returncode == 0
+        r = self.cli("inspect", "--format", "{{if .State.Health}}{{.State.Health.Status}}{{else}}{{.State.Status}}{{end}}",
+                     container, check=False)
+        return r.stdout.strip() in ("healthy", "running")
 
     def project(self, project: str) -> dict[str, list[str]]:
         """What exists of a compose project: containers (by compose's label), networks and volumes
@@ -108,7 +114,7 @@ class Checkout:
     path: Path
 
     @classmethod
-    def make(cls, dest: Path, robot_hosts: list[str]) -> "Checkout":
+    def clone(cls, dest: Path, robot_hosts: list[str]) -> "Checkout":
         subprocess.run(["git", "clone", "-q", "--no-hardlinks", str(ROOT), str(dest)], check=True, timeout=120)
         diff = subprocess.run(["git", "-C", str(ROOT), "diff", "HEAD", "--binary"], capture_output=True,
                               check=True, timeout=60).stdout
@@ -125,11 +131,61 @@ class Checkout:
 
     def compose_sh(self, *args: str, env: dict[str, str], timeout: float = 900) -> subprocess.CompletedProcess:
         """deploy/compose.sh of this checkout; raises with its output if it fails."""
+        return self._run(["sh", str(self.path / "deploy" / "compose.sh"), *args], env, timeout)
+
+    def make(self, target: str, env: dict[str, str], timeout: float = 900) -> subprocess.CompletedProcess:
+        """``make TARGET`` in this checkout, as a lab runs it (make compose-up, make compose-down), with
+        this interpreter's virtual environment: a stamp newer than the clone's pyproject.toml says its
+        installs are done (else make would install T2H from the clone into it)."""
+        venv = Path(sys.executable).parent.parent
+        stamp = self.path.parent / "compose-installed.stamp"
+        stamp.touch()
+        return self._run(["make", "--no-print-directory", "-C", str(self.path), target, f"VENV={venv}",
+                          f"COMPOSE_STAMP={stamp}"], env, timeout)
+
+    def _run(self, argv: list[str], env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
         t0 = time.monotonic()
-        r = subprocess.run(["sh", str(self.path / "deploy" / "compose.sh"), *args], capture_output=True, text=True,
-                           timeout=timeout, env=env)
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env)
         r.elapsed_s = time.monotonic() - t0  # type: ignore[attr-defined]
         if r.returncode != 0:
-            raise AssertionError(f"deploy/compose.sh {' '.join(args)} failed ({r.returncode}):\n"
-                                 f"{r.stdout[-4000:]}\n{r.stderr[-8000:]}")
+            raise AssertionError(f"{' '.join(argv)} failed ({r.returncode}):\n{r.stdout[-4000:]}\n{r.stderr[-8000:]}")
         return r
+
+
+#: What a test run names its things: ``t2h-test-<pid>-<4 hex>`` (run_id), then ``-<site>`` or ``:tag``.
+_RUN_NAME = re.compile(r"^(?:localhost/)?t2h-test-(\d+)-[0-9a-f]{4}(?:[-_:].*)?$")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def remove_dead_runs(engine: Engine) -> list[str]:
+    """Remove what earlier test runs left when their pytest process was killed (no finalizer ran):
+    containers, pods, volumes, networks and images named after a run whose process is gone. A run
+    still alive (another suite on this machine) keeps everything. Returns what was removed."""
+    def dead(name: str) -> bool:
+        m = _RUN_NAME.match(name)
+        return bool(m) and not _alive(int(m.group(1)))
+
+    removed = []
+    kinds = [("container", ["ps", "-a", "--format", "{{.Names}}"], ["rm", "-f", "-t", "0"]),
+             ("pod", ["pod", "ls", "--format", "{{.Name}}"], ["pod", "rm", "-f"]),
+             ("volume", ["volume", "ls", "--format", "{{.Name}}"], ["volume", "rm", "-f"]),
+             ("network", ["network", "ls", "--format", "{{.Name}}"], ["network", "rm"]),
+             ("image", ["images", "--format", "{{.Repository}}:{{.Tag}}"], ["rmi", "-f"])]
+    for kind, ls, rm in kinds:
+        if kind == "pod" and engine.name != "podman":
+            continue
+        # pods are named pod_<project> by podman-compose
+        names = [n for n in engine.cli(*ls).stdout.split() if dead(n.removeprefix("pod_"))]
+        for n in names:
+            engine.cli(*rm, n, check=False, timeout=120)
+            removed.append(f"{kind} {n}")
+    return removed

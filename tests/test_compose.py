@@ -1,4 +1,4 @@
-"""The compose stack under a real container engine, as a lab runs it (deploy/compose.sh, `make compose-up`).
+"""The compose stack under a real container engine, as a lab runs it (`make compose-up`, deploy/compose.sh).
 
 The engine is the one deploy/compose.sh picks: Docker Compose when a Docker daemon answers, else
 podman + podman-compose with deploy/containers.conf (CI: podman, runc, netavark, debootstrap and
@@ -6,25 +6,30 @@ podman-compose, installed by `make test`). From a fresh clone of this repository
 
 - the image builds (its base built from Debian's packages when no registry has one and no base is
   here yet, reused when present), runs as a user of its own, and carries no test or plotting package;
-- the simulated stack (robot site + operator on one machine) comes up healthy, its healthcheck
-  costs a few ms of CPU (``t2h health`` ~0.4 s), and only loopback ports are published;
+- ``make compose-up``: the simulated stack (robot site + operator on one machine) comes up healthy,
+  its healthcheck costs a few ms of CPU (``t2h health`` ~0.4 s), and only loopback ports are
+  published. It is started once and shared by the tests below (each stack start costs ~20 s and
+  both cores), the WAN pair's included;
 - a Quest app speaking the real protocol (tests/quest_client.py) on the published port calibrates
   (B), squeezes the simulated plum (trigger) and feels it;
 - the haptics container's process killed -> the restart policy brings it back, healthy, and the
   feel returns;
-- compose-down leaves no container, network, volume (or podman pod) of the project behind;
-- the WAN pair: robot site and operator site as two compose projects on two networks, linked only
-  by a gateway that forwards the robot router's TLS port; the app at the operator site feels the
-  plum at the robot site, and a client on the operator network without credentials reaches nothing.
+- the WAN pair: that stack as the robot site and an operator site as a second compose project on
+  a network of its own, linked only by a gateway that forwards the robot router's TLS port; the
+  app at the operator site feels the plum at the robot site, and a client on the operator network
+  without credentials reaches nothing;
+- last, ``make compose-down`` leaves no container, network, volume (or podman pod) behind.
 
 Every container, network, volume and image is named after the run (tests/containers.py) and
-removed at the end, also when a test fails; the base image and the layer cache stay (warm runs).
+removed at the end, also when a test fails; what a killed run left (no finalizer ran) is removed
+at the start. The base image and the layer cache stay (warm runs).
 Figures (build, up, restart times, image size, healthcheck CPU) go to out/test_compose.json.
 """
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import time
 import urllib.request
@@ -37,7 +42,7 @@ from t2h.schemas.messages import CalibrationStatus, RobotState
 from t2h.services.runtime.config import ZenohConfig
 from t2h.services.runtime.service import open_session
 
-from .containers import LOCAL_BASE, Checkout, Engine, clean_env, run_id
+from .containers import LOCAL_BASE, Checkout, Engine, clean_env, remove_dead_runs, run_id
 from .quest_client import QuestClient
 from .util import ROOT, Collector, commander_has_stream, free_port, wait_until
 
@@ -61,7 +66,10 @@ def _save_figures() -> None:
 
 @pytest.fixture(scope="module")
 def engine() -> Engine:
-    return Engine.detect()
+    e = Engine.detect()
+    # what a killed run (no finalizer) left behind is removed first: its containers would still run
+    FIGURES["dead_runs_removed"] = len(remove_dead_runs(e))
+    return e
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +80,7 @@ def run() -> str:
 @pytest.fixture(scope="module")
 def checkout(tmp_path_factory) -> Checkout:
     # robot-site: the name the operator site dials in the WAN pair (checked against the certificate)
-    return Checkout.make(tmp_path_factory.mktemp("clone") / "t2h", robot_hosts=["localhost", "robot-site"])
+    return Checkout.clone(tmp_path_factory.mktemp("clone") / "t2h", robot_hosts=["localhost", "robot-site"])
 
 
 @pytest.fixture(scope="module")
@@ -205,13 +213,46 @@ class Loop:
 # ---- one machine: the simulated stack ------------------------------------------------------------------
 
 
+def _overlay(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
 @pytest.fixture(scope="module")
-def lab(engine, run, checkout, image):
-    env = site_env(run, image, f"{run}-lab")
-    t0 = time.monotonic()
+def wan(engine, run):
+    """The "internet" of the WAN pair: a network of its own (its test is the last before compose-down)."""
+    name = f"{run}-wan"
+    engine.cli("network", "create", name)
     try:
-        r = checkout.compose_sh("up", "sim", env=env, timeout=600)
-        FIGURES["lab_up_s"] = round(time.monotonic() - t0, 1)
+        yield name
+    finally:
+        engine.cli("network", "rm", name, check=False)
+
+
+@pytest.fixture(scope="module")
+def lab(engine, run, checkout, image, wan, tmp_path_factory):
+    """`make compose-up`: the simulated stack (robot site + operator) of a fresh clone, started once
+    for every test below. It doubles as the robot site of the WAN pair: on the "internet" it offers
+    only a gateway that forwards its router's TLS port (as a site's firewall would)."""
+    gateway = _overlay(tmp_path_factory.mktemp("overlays") / "robot-wan.yaml", f"""
+services:
+  wan-gateway:
+    image: {image}
+    restart: unless-stopped
+    command: ["wan-proxy", "--listen", "0.0.0.0:7448", "--target", "router:7448"]
+    networks:
+      default: {{}}
+      wan: {{aliases: [robot-site]}}
+networks:
+  default: {{}}
+  wan: {{external: true, name: {wan}}}
+""")
+    env = site_env(run, image, f"{run}-lab", T2H_OVERLAYS=str(gateway))
+    try:
+        r = checkout.make("compose-up", env=env, timeout=600)
+        FIGURES["lab_up_s"] = round(r.elapsed_s, 1)  # the (cached) build, up, and healthy
+        healthy = re.search(r"up and healthy after (\d+) s", r.stderr)
+        FIGURES["lab_up_to_healthy_s"] = int(healthy.group(1)) if healthy else None
         yield {"env": env, "status": r.stdout}
     finally:
         down(engine, checkout, "sim", env)
@@ -246,7 +287,7 @@ def test_image_builds_from_a_fresh_clone_non_root_without_test_or_plot_packages(
 def test_the_simulated_stack_comes_up_healthy_on_loopback_ports(engine, lab):
     project = lab["env"]["T2H_PROJECT"]
     names = containers_of(engine, project)
-    assert set(names) == SITE_SERVICES | {"quest-bridge"}
+    assert set(names) == SITE_SERVICES | {"quest-bridge", "wan-gateway"}
     assert all(engine.healthy(c) for c in names.values())
     for service, c in names.items():
         for container_port, bindings in (engine.inspect(c)["NetworkSettings"]["Ports"] or {}).items():
@@ -320,64 +361,31 @@ def test_a_killed_haptics_process_is_restarted_and_the_feel_returns(engine, chec
         session.close()
 
 
-def test_compose_down_leaves_no_container_network_or_volume(engine, checkout, lab):
-    project = lab["env"]["T2H_PROJECT"]
-    before = leftovers(engine, project)
-    assert before["containers"] and before["networks"] and before["volumes"]  # what there is to remove
-    t0 = time.monotonic()
-    checkout.compose_sh("down", "sim", env=lab["env"], timeout=180)
-    FIGURES["lab_down_s"] = round(time.monotonic() - t0, 1)
-    assert leftovers(engine, project) == {}
-
-
 # ---- two sites: robot site and remote operator, linked only through the TLS port ----------------------
 
 
-def _overlay(path: Path, text: str) -> Path:
-    path.write_text(text)
-    return path
-
-
-def test_wan_pair_feels_across_the_tls_link_and_refuses_the_unauthenticated(engine, run, checkout, image, tmp_path):
-    wan = f"{run}-wan"
-    robot_env = site_env(run, image, f"{run}-robot")
+def test_wan_pair_feels_across_the_tls_link_and_refuses_the_unauthenticated(engine, run, checkout, image, lab, wan,
+                                                                            tmp_path):
+    """The lab's stack is the robot site; the operator site is a second project on a network of its
+    own, whose router alone also joins the "internet" and dials the gateway (robot-site:7448)."""
+    robot_env = lab["env"]
     operator_env = site_env(run, image, f"{run}-operator", REMOTE_ROUTER="tls/robot-site:7448")
-    # The "internet": a network of its own, on which the robot site offers only a gateway that forwards
-    # its router's TLS port (as a site's firewall would), and the operator site's router dials it.
-    robot_overlay = _overlay(tmp_path / "robot-wan.yaml", f"""
-services:
-  wan-gateway:
-    image: {image}
-    restart: unless-stopped
-    command: ["wan-proxy", "--listen", "0.0.0.0:7448", "--target", "router:7448"]
-    networks:
-      default: {{}}
-      wan: {{aliases: [robot-site]}}
-networks:
-  default: {{}}
-  wan: {{external: true, name: {wan}}}
-""")
-    operator_overlay = _overlay(tmp_path / "operator-wan.yaml", f"""
+    operator_env["T2H_OVERLAYS"] = str(_overlay(tmp_path / "operator-wan.yaml", f"""
 services:
   router:
     networks: [default, wan]
 networks:
   default: {{}}
   wan: {{external: true, name: {wan}}}
-""")
-    robot_env["T2H_OVERLAYS"] = str(robot_overlay)
-    operator_env["T2H_OVERLAYS"] = str(operator_overlay)
-    sites = (("operator-site", operator_env), ("sim-robot-site", robot_env))
-    engine.cli("network", "create", wan)
+"""))
     session = loop = None
     try:
         t0 = time.monotonic()
-        checkout.compose_sh("up", "sim-robot-site", env=robot_env, timeout=600)
         checkout.compose_sh("up", "operator-site", env=operator_env, timeout=600)
-        FIGURES["wan_pair_up_s"] = round(time.monotonic() - t0, 1)
+        FIGURES["operator_site_up_s"] = round(time.monotonic() - t0, 1)
         robot_c = containers_of(engine, robot_env["T2H_PROJECT"])
         operator_c = containers_of(engine, operator_env["T2H_PROJECT"])
-        assert set(robot_c) == SITE_SERVICES | {"wan-gateway"} and set(operator_c) == {"router", "quest-bridge"}
+        assert set(operator_c) == {"router", "quest-bridge"}
         on_wan = {c for c in (*robot_c.values(), *operator_c.values()) if wan in engine.inspect(c)["NetworkSettings"]["Networks"]}
         assert on_wan == {robot_c["wan-gateway"], operator_c["router"]}
 
@@ -413,10 +421,15 @@ networks:
             loop.close()
         if session is not None:
             session.close()
-        for stack, env in sites:
-            down(engine, checkout, stack, env)
-        engine.cli("network", "rm", wan, check=False)
-        _save_figures()
-    for _, env in sites:
-        assert leftovers(engine, env["T2H_PROJECT"]) == {}
-    assert not engine.exists("network", wan)
+        down(engine, checkout, "operator-site", operator_env)
+    assert leftovers(engine, operator_env["T2H_PROJECT"]) == {}
+
+
+def test_compose_down_leaves_no_container_network_or_volume(engine, checkout, lab):
+    project = lab["env"]["T2H_PROJECT"]
+    before = leftovers(engine, project)
+    assert before["containers"] and before["networks"] and before["volumes"]  # what there is to remove
+    t0 = time.monotonic()
+    checkout.make("compose-down", env=lab["env"], timeout=180)
+    FIGURES["lab_down_s"] = round(time.monotonic() - t0, 1)
+    assert leftovers(engine, project) == {}
