@@ -25,7 +25,8 @@
 # Environment: T2H_PROJECT (compose project name; default t2h, or t2h-operator for the operator site),
 # T2H_OVERLAYS (more compose files laid over the stack's, e.g. a site's own settings),
 # T2H_IMAGE, T2H_BASE_IMAGE, T2H_EXTRAS (the image's extras), BUILD_CA (a CA bundle pip trusts during
-# the build: deploy/build-ca/README.md), T2H_UP_TIMEOUT_S (180), and every variable of deploy/.env.
+# the build: deploy/build-ca/README.md), PIP_INDEX_URL (a package index of the lab's own, for the
+# build), T2H_UP_TIMEOUT_S (180), and every variable of deploy/.env.
 set -eu
 
 here=$(cd "$(dirname "$0")" && pwd)
@@ -114,7 +115,8 @@ build() {
     say "building $T2H_IMAGE from $b with $ENGINE"
     # shellcheck disable=SC2086
     "$ENGINE" build -f "$here/Dockerfile" -t "$T2H_IMAGE" --build-arg "BASE=$b" \
-        ${T2H_EXTRAS+--build-arg "EXTRAS=$T2H_EXTRAS"} "$repo" >&2
+        ${T2H_EXTRAS+--build-arg "EXTRAS=$T2H_EXTRAS"} ${PIP_INDEX_URL:+--build-arg "PIP_INDEX_URL=$PIP_INDEX_URL"} \
+        "$repo" >&2
     T2H_BASE_IMAGE=$b
 }
 
@@ -199,5 +201,5 @@ case "$cmd" in
         ;;
     status) stack "${1:-sim}"; status ;;
     compose) stack "${1:-sim}"; [ $# -gt 0 ] && shift; compose "$@" ;;
-    *) sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; [ -z "$cmd" ] || exit 2 ;;
+    *) sed -n '2,/^set -eu/p' "$0" | sed '$d; s/^# \{0,1\}//'; [ -z "$cmd" ] || exit 2 ;;
 esac
