@@ -31,7 +31,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     # tools
     "calibrate": ("t2h.services.tools.calibrate", "ask the haptics service to calibrate and wait for it"),
     "health": ("t2h.services.tools.health", "which services are alive, and their health messages"),
-    "record": ("t2h.services.tools.record", "record tactile frames from Zenoh into a folder for the replay driver"),
+    "record": ("t2h.services.recorder.service", "record every stream (or a subset) into one MCAP file; --info FILE"),
+    "inspect": ("t2h.services.tools.inspect", "what an MCAP recording holds: streams, counts, rates, gaps"),
+    "replay": ("t2h.services.tools.replay", "republish a recording on Zenoh; through haptics/autonomy, compare f"),
+    "sample-session": ("t2h.services.tools.sample_session", "record the small grasp-with-slip session of the replay test"),
+    "view": ("t2h.services.tools.view", "live Foxglove WebSocket view of a running system (loopback by default)"),
     "certs": ("t2h.services.tools.certs", "make the lab CA, each site's certificate and the passwords (mTLS, ACL)"),
     "wan-proxy": ("t2h.services.tools.wanproxy", "user-space TCP proxy adding WAN delay, jitter, outages"),
     "keys": ("t2h.services.tools.keys", "print the key-expression table"),
@@ -65,5 +69,28 @@ def main(argv: list[str] | None = None) -> int:
     return int(module.main(rest) or 0)
 
 
+def exit_now(rc: int) -> None:
+    """End the process with ``rc`` once a command has returned: every service has closed its session
+    and its files by then. The interpreter's own teardown is skipped on purpose: it was seen to
+    block for seconds in the finalizers of Zenoh objects (garbage collection at exit, on a loaded
+    machine), long enough for a launcher's stop timeout to SIGKILL a process that had stopped
+    cleanly."""
+    import logging
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    logging.shutdown()
+    os._exit(rc)
+
+
+def run() -> None:
+    """The process entry point (the ``t2h`` console script and ``python -m t2h``)."""
+    exit_now(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -52,9 +52,11 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
         cols = [health, feedback, robot]
         expected = {"sensor", "haptics", "autonomy", "commander", "quest_bridge", "world"}
         wait_until(lambda: expected <= services, timeout=40, what=f"health from {expected} (got {services})")
-        # haptics calibrated itself on start, so feedback is live (f = 0: the gripper is open)
+        # haptics calibrated itself on start, so feedback is live (f ~ 0: the gripper is open). Not exactly 0:
+        # eta is the mean of the per-frame noise maxima, so one noise pixel can pass it in two consecutive
+        # frames (1 px of 76,800 gives f = 0.0019).
         wait_until(lambda: (m := feedback.last()) and m.state == "active", timeout=30, what="calibrated feedback")
-        assert feedback.last().amplitude == 0.0
+        assert feedback.last().amplitude < 0.05
         wait_until(lambda: (m := robot.last()) and m.backend == "kinematic", what="kinematic robot state")
         # the grasp scene: the gripper starts open around the plum, a few mm wider than it
         from t2h.services.sim import objects
@@ -68,12 +70,19 @@ def test_up_sim_starts_everything_and_stops_on_sigint(tmp_path):
         with QuestClient("127.0.0.1", qport) as app:  # connects (handshake checked)
             app.start_stream(72.0)
             # Triggers released first (the mapping requires it at start): press only once the
-            # commander shows it receives the app's stream, which so far is all released.
+            # commander shows it receives the app's stream (the bridge gives the app the
+            # controls after 0.5 s of streaming), which so far is all released.
             commander_has_stream(robot)
             app.set_inputs("right", index=1.0)
             t_close = time.monotonic()
-            wait_until(lambda: [h for h in app.haptics("right") if h.amplitude > 0.2], timeout=30,
-                       what="vibration on the right controller")
+
+            def felt():
+                if robot.last().mode == "watchdog":  # a loaded machine tripped it: held controls count again
+                    app.set_inputs("right", index=0.0)  # only after a release, as for a person
+                    time.sleep(0.15)
+                    app.set_inputs("right", index=1.0)
+                return [h for h in app.haptics("right") if h.amplitude > 0.2]
+            wait_until(felt, timeout=30, what="vibration on the right controller")
             felt_after = time.monotonic() - t_close
             app.set_inputs("right", index=0.0)
             app.stop_stream()

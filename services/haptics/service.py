@@ -9,6 +9,11 @@ slip events. Outputs: the haptic feedback (on every processed frame, and at ``id
 no frames come so the controller is told to stop), per-sensor contact, calibration status (on
 every change, at most ``status_rate_hz`` while calibrating, and once a second for late joiners).
 
+Restarts: the calibration is stored after every finished calibration and loaded at start
+(:mod:`.store`, rules in :mod:`.logic`); a resumed calibration is said in the log, the calibration
+status message and the health flag ``calibration:resumed``. The commander's robot state feeds the
+calibration guard (no calibration while the gripper holds something).
+
 Safe meanings: before the first calibration and while calibrating, f = 0 (state says why); a
 sensor whose frames are stale counts as p = 0 and is listed in ``stale_sensors``; when every sensor
 is stale, f = 0 with state ``stale``.
@@ -19,11 +24,12 @@ import dataclasses
 import time
 
 from t2h.schemas import keys
-from t2h.schemas.codec import DecodeError
+from t2h.schemas.codec import DecodeError, decode
 from t2h.schemas.messages import (
     CalibrationRequest,
     CalibrationStatus,
     HapticFeedback,
+    RobotState,
     SensorContact,
     SlipEvent,
     TactileFrame,
@@ -32,8 +38,10 @@ from t2h.services.runtime.cli import run_service
 from t2h.services.runtime.images import frame_to_array
 from t2h.services.runtime.service import Service
 
+from . import store
 from .config import HapticsSettings
 from .logic import CalibrationEvent, CalibrationState, HapticsLogic
+from .variation import VariationImages
 
 
 class HapticsService(Service):
@@ -57,6 +65,62 @@ class HapticsService(Service):
         self._last_status_wall = 0.0
         self.feedback_count = 0
         self.slips = self.subscribe(keys.slip_event(self.robot), SlipEvent, keys.EVENT) if cfg.slip_pattern else None
+        self.variation = VariationImages(self, list(cfg.sensors), cfg.variation_rate_hz)
+        # The robot state (>= 100 Hz) only matters when a calibration starts: kept raw, decoded then, and
+        # it does not wake the loop (which runs on every tactile frame).
+        self._robot_raw: tuple[bytes, float] | None = None
+        self._robot_used: tuple[bytes, float] | None = None
+        self._decls.append(self.session.declare_subscriber(keys.robot_state(self.robot), self._on_robot_state))
+        self.store_path = store.store_path(cfg, self.robot, self.instance)
+        self.store_errors = 0
+        self._restore()
+
+    # Runs on a Zenoh thread: keep the newest, nothing else.
+    def _on_robot_state(self, sample) -> None:
+        self._robot_raw = (sample.payload.to_bytes(), time.monotonic())
+
+    def _update_robot_state(self) -> None:
+        raw = self._robot_raw
+        if raw is None or raw is self._robot_used:
+            return
+        self._robot_used = raw
+        try:
+            msg = decode(raw[0], RobotState)
+        except DecodeError as exc:
+            self.decode_error(keys.robot_state(self.robot), exc)
+            return
+        self.logic.on_robot_state(msg.grasped, msg.grasp_id, self.now_ns(raw[1]))
+
+    # ---- the stored calibration ---------------------------------------------------------------
+    def _restore(self) -> None:
+        if self.store_path is None:
+            return
+        try:
+            stored = store.load(self.store_path, self.cfg, self.robot)
+        except store.StoreError as exc:
+            self.store_errors += 1
+            self.log.error("stored calibration %s not used: %s", self.store_path, exc)
+            self.logic.calibrator.message = f"stored calibration not used: {exc}"[:500]
+            return
+        if stored is None:
+            self.log.info("no stored calibration at %s yet", self.store_path)
+            return
+        self.logic.restore(stored, str(self.store_path))
+        self.publish_status(force=True)
+
+    def _save(self) -> None:
+        if self.store_path is None:
+            return
+        sensors = self.logic.stored_sensors()
+        if not sensors:
+            return
+        try:
+            store.save(self.store_path, store.encode(self.cfg, self.robot, self.logic.calibrator.calibration_id,
+                                                     sensors))
+            self.log.info("calibration %d stored in %s", self.logic.calibrator.calibration_id, self.store_path)
+        except OSError as exc:  # a full or read-only disk must not stop the feedback
+            self.store_errors += 1
+            self.log.error("could not store the calibration in %s: %s", self.store_path, exc)
 
     def now_ns(self, wall: float | None = None) -> int:
         """The logic's time (:meth:`Clock.monotonic_ns`), now or at a ``time.monotonic()`` reading."""
@@ -70,6 +134,8 @@ class HapticsService(Service):
             self.publish_status()
             return
         self.publish_status(force=True, state=None if ev.kind in ("started", "done") else ev.state)
+        if ev.kind == "done":
+            self._save()
         if ev.finished:
             self.finish_queries(ev.state)
 
@@ -92,13 +158,16 @@ class HapticsService(Service):
         self.pending_queries.clear()
 
     def handle_requests(self) -> None:
-        for req in self.cal_requests.take():
+        requests = self.cal_requests.take()
+        if requests or self.logic.calibrator.wanted_on_start:
+            self._update_robot_state()  # the calibration guard needs the newest robot state
+        for req in requests:
             sensors = list(req.msg.sensors) if req.msg is not None else []
             reason = (req.msg.reason if req.msg is not None else "") or ("query" if req.is_query else "request")
             if req.is_query:
                 self.pending_queries.append(req)  # answered when this calibration has finished
-            self.on_calibration(self.logic.calibrator.start(sensors, reason, self.now_ns()))
-        self.on_calibration(self.logic.calibrator.start_if_wanted(self.now_ns()))
+            self.on_calibration(self.logic.start_calibration(sensors, reason, self.now_ns()))
+        self.on_calibration(self.logic.start_if_wanted(self.now_ns()))
 
     # ---- frames -------------------------------------------------------------------------------
     def process_frames(self) -> bool:
@@ -115,6 +184,8 @@ class HapticsService(Service):
                 if use == "rejected":
                     continue
                 new = True
+                if use == "contact":  # a live view's variation image (only while one is watched)
+                    self.variation.offer(sid, self.logic.tracks[sid], img, msg.header.stamp_ns, self.now_ns())
                 out = self.out_contact.get(sid)
                 if use == "contact" and out is not None:
                     t = self.logic.tracks[sid]
@@ -152,7 +223,7 @@ class HapticsService(Service):
         self.finish_queries("failed" if state == "calibrating" else state)
 
     def health_extra(self):
-        c = {"feedback_out": self.feedback_count}
+        c = {"feedback_out": self.feedback_count, "calibration_store_errors": self.store_errors}
         for t in self.logic.tracks.values():
             c[f"{t.sensor_id}_frames"] = t.frames
             c[f"{t.sensor_id}_shape_rejects"] = t.shape_rejects

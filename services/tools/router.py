@@ -23,7 +23,7 @@ from pydantic import Field
 from t2h.services.runtime.cli import parse_settings, settings_parser, setup_logging
 from t2h.services.runtime.config import Frozen, ServiceSettings
 from t2h.services.runtime.healthfile import HealthFile
-from t2h.services.runtime.service import apply_credentials
+from t2h.services.runtime.service import apply_credentials, close_session
 
 log = logging.getLogger("t2h.router")
 
@@ -135,6 +135,6 @@ def main(argv: list[str] | None = None) -> int:
                     health = HealthFile("")
     finally:
         health.clear()
-        session.close()
+        close_session(session, what="the router's session")
     log.info("router stopped")
     return 0
