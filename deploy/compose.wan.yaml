@@ -3,8 +3,9 @@
 #   docker compose -f deploy/compose.wan.yaml up -d          (podman-compose: the same arguments)
 # The Quest bridge and this site's router; the router dials the robot site's router over mutual
 # TLS (REMOTE_ROUTER in deploy/.env, the robot site's TLS port) with the operator's certificate and
-# password, and listens only on compose's private network (no Zenoh port is published here, nothing
-# to open in this site's firewall but the headset's port). The robot site runs compose.yaml.
+# password, and listens on compose's private network and the host's loopback (ZENOH_PORT: for the
+# bridge, which runs on the host's network; nothing to open in this site's firewall but the
+# headset's port). The robot site runs compose.yaml.
 # Files from `t2h certs` this site needs: ca.pem, operator.pem, operator-key.pem,
 # operator-site-users.txt, operator.password (docs/deployment.md).
 name: t2h-operator
@@ -48,17 +49,28 @@ services:
       - ./certs/operator-key.pem:/etc/t2h/certs/operator-key.pem:ro
       - ./certs/operator-site-users.txt:/etc/t2h/certs/operator-site-users.txt:ro
       - ./certs/operator.password:/etc/t2h/certs/operator.password:ro
+    # plain TCP on the host's loopback only (the bridge); every session logs in, access control applies
+    ports: ["127.0.0.1:${ZENOH_PORT:-7447}:7447"]
     # healthy while this router runs, whether or not the robot site answers (the WAN may be down:
     # the bridge then sends no vibration and the commander's watchdog stops the arm)
     healthcheck: {<<: *health, start_period: 10s}
 
+  # On the host's network, as at the robot site (deploy/compose.yaml): the headset's own address
+  # decides whether it may connect (loopback, `allow`, pairing).
   quest-bridge:
     <<: *service
-    command: ["quest-bridge"]
-    # loopback unless asked otherwise: QUEST_HOST=0.0.0.0 lets a headset on the Wi-Fi connect
-    ports: ["${QUEST_HOST:-127.0.0.1}:${QUEST_PORT:-10000}:10000"]
+    network_mode: host
+    command: ["quest-bridge", "--set", 'quest_bridge.host="${QUEST_HOST:-127.0.0.1}"',
+              "--set", "quest_bridge.port=${QUEST_PORT:-10000}"]
+    environment:
+      <<: *operator-env
+      T2H_ZENOH__CONNECT: '["tcp/127.0.0.1:${ZENOH_PORT:-7447}"]'
     volumes:
       - ./certs/operator.password:/etc/t2h/certs/operator.password:ro
+      - quest-bridge-state:/var/lib/t2h/state
     depends_on:
       router:
         condition: service_healthy
+
+volumes:
+  quest-bridge-state:

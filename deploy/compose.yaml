@@ -54,7 +54,7 @@ services:
     <<: *service
     command: ["router", "--set", 'router.listen=["tcp/0.0.0.0:7447","tls/0.0.0.0:7448"]',
               "--set", 'router.config_file="/etc/t2h/zenoh-robot.json5"']
-    # 7447: loopback only (containers on the host network, e.g. the franky commander); 7448: TLS, the outside
+    # 7447: loopback only (containers on the host network: the Quest bridge, the franky commander); 7448: TLS, the outside
     ports: ["127.0.0.1:${ZENOH_PORT:-7447}:7447", "${ZENOH_TLS_HOST:-0.0.0.0}:${ZENOH_TLS_PORT:-7448}:7448"]
     volumes:
       - ./zenoh-robot.json5:/etc/t2h/zenoh-robot.json5:ro
@@ -96,19 +96,27 @@ services:
     command: ["console", "--set", 'console.host="0.0.0.0"', "--set", "console.allow_lan=true"]
     ports: ["${CONSOLE_HOST:-127.0.0.1}:${CONSOLE_PORT:-8090}:8090"]
 
+  # On the host's network: the bridge admits a headset by its address (loopback, `allow`, pairing:
+  # docs/quest.md), which a published port would replace with the engine's gateway. It listens on
+  # the host's QUEST_HOST:QUEST_PORT itself (loopback unless asked otherwise: QUEST_HOST=0.0.0.0 lets
+  # a headset on the Wi-Fi ask to be paired) and reaches the router on the host's loopback.
   quest-bridge:
     <<: *service
     profiles: [operator]
-    command: ["quest-bridge"]
-    # loopback unless asked otherwise: QUEST_HOST=0.0.0.0 lets a headset on the Wi-Fi connect
-    ports: ["${QUEST_HOST:-127.0.0.1}:${QUEST_PORT:-10000}:10000"]
+    network_mode: host
+    command: ["quest-bridge", "--set", 'quest_bridge.host="${QUEST_HOST:-127.0.0.1}"',
+              "--set", "quest_bridge.port=${QUEST_PORT:-10000}"]
     # the bridge speaks for the operator (the headset is at this site)
     environment:
       <<: *robot-env
+      T2H_ZENOH__CONNECT: '["tcp/127.0.0.1:${ZENOH_PORT:-7447}"]'
       T2H_ZENOH__USER: operator
       T2H_ZENOH__PASSWORD_FILE: /etc/t2h/certs/operator.password
     volumes:
       - ./certs/operator.password:/etc/t2h/certs/operator.password:ro
+      # the paired headsets, kept across restarts and re-creations
+      - quest-bridge-state:/var/lib/t2h/state
 
 volumes:
   haptics-state:
+  quest-bridge-state:

@@ -12,8 +12,8 @@ podman-compose, installed by `make test`). From a fresh clone of this repository
   both cores), the WAN pair's included;
 - a Quest app speaking the real protocol (tests/quest_client.py) on the published port calibrates
   (B), squeezes the simulated plum (trigger) and feels it;
-- the haptics container's process killed -> the restart policy brings it back, healthy, and the
-  feel returns;
+- the haptics container's process killed -> the restart policy brings it back, healthy, with the
+  stored calibration (no new one), and the feel returns;
 - the WAN pair: that stack as the robot site and an operator site as a second compose project on
   a network of its own, linked only by a gateway that forwards the robot router's TLS port; the
   app at the operator site feels the plum at the robot site, and a client on the operator network
@@ -27,6 +27,7 @@ Figures (build, up, restart times, image size, healthcheck CPU) go to out/test_c
 """
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import re
@@ -192,8 +193,15 @@ class Loop:
                 seen["since"] = time.monotonic()
             return None
 
+        t0 = time.monotonic()
         try:
             return wait_until(check, timeout=timeout, interval=0.05, what=what)
+        except AssertionError as exc:  # what the app and the robot site saw meanwhile, to tell a stall from a fault
+            r = self.robot.last()
+            felt = [h.amplitude for h in self.app.haptics("right") if h.t >= t0]
+            raise AssertionError(f"{exc}; robot: mode {r and r.mode}, gripper {r and r.gripper_width_m:.4f} m; "
+                                 f"{len(felt)} haptic frames, max amplitude {max(felt, default=0):.2f}; "
+                                 f"load average {os.getloadavg()[0]:.1f}") from None
         finally:
             self.app.set_inputs("right", **{trigger: 0.0})
 
@@ -293,9 +301,31 @@ def test_the_simulated_stack_comes_up_healthy_on_loopback_ports(engine, lab):
         for container_port, bindings in (engine.inspect(c)["NetworkSettings"]["Ports"] or {}).items():
             for b in bindings or []:
                 assert b["HostIp"] == "127.0.0.1", f"{service} publishes {container_port} on {b['HostIp']}"
+    # the bridge, on the host's network, listens on the host's loopback alone
+    assert listening(int(lab["env"]["QUEST_PORT"])) == {"127.0.0.1"}
     # the console's page through its published port
     with urllib.request.urlopen(f"http://127.0.0.1:{lab['env']['CONSOLE_PORT']}/", timeout=10) as resp:
         assert resp.status == 200 and "text/html" in resp.headers["Content-Type"]
+
+
+def listening(port: int) -> set[str]:
+    """The local addresses with a TCP socket listening on ``port`` on this host (/proc/net/tcp, tcp6)."""
+    out = set()
+    for name in ("tcp", "tcp6"):
+        try:
+            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            addr, p = local.split(":")
+            if state != "0A" or int(p, 16) != port:  # 0A: LISTEN
+                continue
+            raw = bytes.fromhex(addr)
+            # the kernel prints each 32-bit word in host (little-endian) order
+            raw = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
+            out.add(str(ipaddress.ip_address(raw)))
+    return out
 
 
 def test_a_healthcheck_costs_a_few_ms_of_cpu(engine, lab):
@@ -330,13 +360,27 @@ def test_the_quest_app_calibrates_squeezes_the_plum_and_feels_it(checkout, lab):
         session.close()
 
 
+def test_a_headset_is_paired_in_the_bridge_container_and_kept_in_its_volume(engine, lab):
+    """docs/quest.md's pairing, the compose way: `exec quest-bridge t2h quest-bridge pair ADDRESS`
+    (a documentation address: nothing is sent to it), kept in the bridge's state volume."""
+    bridge = containers_of(engine, lab["env"]["T2H_PROJECT"])["quest-bridge"]
+    headset = "192.0.2.37"
+    r = engine.cli("exec", bridge, "t2h", "quest-bridge", "pair", headset, check=False, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert headset in engine.cli("exec", bridge, "t2h", "quest-bridge", "status", timeout=60).stdout
+    mounts = {m["Destination"]: m for m in engine.inspect(bridge)["Mounts"]}
+    assert mounts["/var/lib/t2h/state"]["Type"] == "volume"
+    stored = engine.cli("exec", bridge, "sh", "-c", "cat /var/lib/t2h/state/t2h/quest-pairings-*.json").stdout
+    assert headset in stored
+
+
 def test_a_killed_haptics_process_is_restarted_and_the_feel_returns(engine, checkout, lab):
     haptics = containers_of(engine, lab["env"]["T2H_PROJECT"])["haptics"]
     session = observer(checkout, lab["env"])
     loop = None
     try:
         loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
-        loop.calibrate()
+        made = loop.calibrate()
         loop.squeeze_and_feel()
         pid = engine.host_pid(haptics)
         restarts = engine.inspect(haptics)["RestartCount"]
@@ -351,8 +395,12 @@ def test_a_killed_haptics_process_is_restarted_and_the_feel_returns(engine, chec
         # healthy on the new process's own file (the healthcheck refuses one of an earlier start)
         health = json.loads(engine.cli("exec", haptics, "cat", "/tmp/t2h-health").stdout.splitlines()[1])
         assert health["service"] == "haptics" and health["uptime_s"] < time.monotonic() - t_kill
-        # calibrated again: deploy/t2h.toml calibrates on start (the gripper is open)
-        wait_until(lambda: loop.calibrated_since(t_kill_ns), timeout=60, what="the restarted haptics calibrated")
+        # the calibration kept: the restarted service resumes the stored one (its state volume), the
+        # same calibration, without calibrating again (deploy/t2h.toml's calibrate_on_start keeps it)
+        resumed = wait_until(lambda: loop.calibrated_since(t_kill_ns), timeout=60, what="the restarted haptics calibrated")
+        assert resumed.calibration_id == made.calibration_id, resumed
+        assert f"stored calibration {made.calibration_id}" in resumed.message, resumed.message
+        assert not [m for m in loop.calib.msgs() if m.header.stamp_ns >= t_kill_ns and m.state == "calibrating"]
         loop.squeeze_and_feel()
         FIGURES["kill_to_feel_s"] = round(time.monotonic() - t_kill, 1)
     finally:
@@ -386,7 +434,7 @@ networks:
         robot_c = containers_of(engine, robot_env["T2H_PROJECT"])
         operator_c = containers_of(engine, operator_env["T2H_PROJECT"])
         assert set(operator_c) == {"router", "quest-bridge"}
-        on_wan = {c for c in (*robot_c.values(), *operator_c.values()) if wan in engine.inspect(c)["NetworkSettings"]["Networks"]}
+        on_wan = {c for c in (*robot_c.values(), *operator_c.values()) if wan in (engine.inspect(c)["NetworkSettings"].get("Networks") or {})}
         assert on_wan == {robot_c["wan-gateway"], operator_c["router"]}
 
         # the operator at the operator site calibrates, squeezes the plum at the robot site and feels it

@@ -149,11 +149,19 @@ def test_ports_come_from_dotenv():
     services = merged("compose.yaml", "compose.sim.yaml")
     assert services["router"]["ports"] == [f"127.0.0.1:{env['ZENOH_PORT']}:7447",
                                            f"{env['ZENOH_TLS_HOST']}:{env['ZENOH_TLS_PORT']}:7448"]
-    assert services["quest-bridge"]["ports"] == [f"{env['QUEST_HOST']}:{env['QUEST_PORT']}:10000"]
     assert services["console"]["ports"] == [f"{env['CONSOLE_HOST']}:{env['CONSOLE_PORT']}:8090"]
     operator_site = load("compose.wan.yaml")["services"]
-    assert operator_site["quest-bridge"]["ports"] == [f"{env['QUEST_HOST']}:{env['QUEST_PORT']}:10000"]
-    assert "ports" not in operator_site["router"]  # the operator site only dials out
+    # the operator site only dials out: its router's plain port is for the bridge on the host's loopback
+    assert operator_site["router"]["ports"] == [f"127.0.0.1:{env['ZENOH_PORT']}:7447"]
+    # The bridge on the host's network (it admits a headset by its address, which a published port
+    # would hide), listening on QUEST_HOST:QUEST_PORT of the host itself
+    for bridge in (services["quest-bridge"], operator_site["quest-bridge"]):
+        assert bridge["network_mode"] == "host" and "ports" not in bridge
+        r = print_config(bridge["command"], bridge["environment"])
+        assert r.returncode == 0, r.stderr
+        cfg = json.loads(r.stdout)
+        assert cfg["quest_bridge"]["host"] == env["QUEST_HOST"] and cfg["quest_bridge"]["port"] == int(env["QUEST_PORT"])
+        assert cfg["quest_bridge"]["allow_loopback"] and cfg["quest_bridge"]["pairing"] and not cfg["quest_bridge"]["allow"]
     # the headset's port and the page without login are on the host's loopback unless asked otherwise
     assert env["QUEST_HOST"] == "127.0.0.1" and env["CONSOLE_HOST"] == "127.0.0.1"
 
@@ -425,6 +433,14 @@ def test_robot_router_grants_each_key_to_exactly_its_identities():
         ("put", "egress", p + "haptics/feedback"): operator | robot | {"viewer"},
         ("put", "egress", p + "ctl/robot/estop"): robot,
         ("declare_liveliness_subscriber", "ingress", p + "alive/haptics/haptics"): operator | robot | {"viewer"},
+        # a Quest bridge at this site serves its admin key (t2h quest-bridge pair); no other ctl key
+        ("declare_queryable", "ingress", p + "ctl/quest_bridge/admin"): robot | {"operator_local"},
+        ("declare_subscriber", "ingress", p + "ctl/quest_bridge/admin"): robot | {"operator_local"},
+        ("reply", "ingress", p + "ctl/quest_bridge/admin"): robot | {"operator_local"},
+        ("query", "egress", p + "ctl/quest_bridge/admin"): robot | {"operator_local"},
+        ("query", "ingress", p + "ctl/quest_bridge/admin"): operator | robot,
+        ("declare_queryable", "ingress", p + "ctl/robot/estop"): robot,
+        ("reply", "ingress", p + "ctl/robot/estop"): robot,
     }
     got = {k: who_may(a, *k) for k in expect}
     assert got == expect
@@ -447,6 +463,12 @@ def test_operator_router_takes_commands_only_from_its_own_site():
         ("declare_subscriber", "ingress", p + "tactile/left/frame"): set(),
         ("liveliness_token", "ingress", p + "alive/haptics/haptics"): robot,
         ("liveliness_token", "ingress", p + "alive/quest_bridge/quest_bridge"): local | robot,
+        # the local bridge serves its admin key; local tools ask it
+        ("declare_queryable", "ingress", p + "ctl/quest_bridge/admin"): local | robot,
+        ("reply", "ingress", p + "ctl/quest_bridge/admin"): local | robot,
+        ("query", "egress", p + "ctl/quest_bridge/admin"): local | robot,
+        ("query", "ingress", p + "ctl/quest_bridge/admin"): local,
+        ("declare_queryable", "ingress", p + "ctl/robot/estop"): robot,
     }
     got = {k: who_may(a, *k) for k in expect}
     assert got == expect
