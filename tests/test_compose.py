@@ -176,7 +176,9 @@ class Loop:
     def _hold(self, trigger: str, done, timeout: float, what: str):
         """Hold a trigger until ``done()``. A loaded machine can trip the commander's watchdog
         (100 ms without controller state); a held control then counts only after a release, so
-        a gripper that stopped moving for a second is let go and pressed again, as a person would."""
+        a gripper that stopped moving for a second (half a second after a watchdog stop) is let go
+        and pressed again, as a person would. After a press the commander is given that long to
+        answer: judged sooner, a stream with gaps would be re-pressed for ever and never move."""
         self.app.set_inputs("right", **{trigger: 1.0})
         seen = {"width": None, "since": time.monotonic()}
 
@@ -184,9 +186,12 @@ class Loop:
             if v := done():
                 return v
             r = self.robot.last()
-            if r is not None and (seen["width"] is None or abs(r.gripper_width_m - seen["width"]) > 1e-4):
+            if r is None:
+                return None
+            idle_s = time.monotonic() - seen["since"]
+            if seen["width"] is None or abs(r.gripper_width_m - seen["width"]) > 1e-4:
                 seen["width"], seen["since"] = r.gripper_width_m, time.monotonic()
-            elif r is not None and (r.mode == "watchdog" or time.monotonic() - seen["since"] > 1.0):
+            elif idle_s > 1.0 or (r.mode == "watchdog" and idle_s > 0.5):
                 self.app.set_inputs("right", **{trigger: 0.0})
                 time.sleep(0.2)
                 self.app.set_inputs("right", **{trigger: 1.0})
