@@ -13,6 +13,7 @@ import json
 import logging
 import signal
 import threading
+import time
 from typing import ClassVar
 
 import pydantic
@@ -21,6 +22,7 @@ from pydantic import Field
 
 from t2h.services.runtime.cli import parse_settings, settings_parser, setup_logging
 from t2h.services.runtime.config import Frozen, ServiceSettings
+from t2h.services.runtime.healthfile import HealthFile
 from t2h.services.runtime.service import apply_credentials, close_session
 
 log = logging.getLogger("t2h.router")
@@ -117,13 +119,27 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     log.info("router %s listening on %s%s", session.zid(), ", ".join(r.listen),
              f", connected to {', '.join(r.connect)}" if r.connect else "")
+    health = HealthFile(settings.health_file)
+    health.clear()
+    t0 = time.monotonic()
     try:
         # Polled: a signal that the kernel hands to one of zenoh's threads does not wake a main thread
         # blocked in an untimed wait, so its handler would not run (seen as a router killed after the
-        # launcher's grace period).
-        while not stop.wait(0.25):
-            pass
+        # launcher's grace period). The health file (container healthcheck) is rewritten while the
+        # Zenoh runtime answers.
+        period_s, next_beat = 1.0 / settings.health_rate_hz, 0.0
+        while not stop.wait(min(0.25, period_s)):
+            if health and time.monotonic() >= next_beat:
+                next_beat = time.monotonic() + period_s
+                routers = [str(z) for z in session.info.routers_zid()]
+                try:
+                    health.beat({"service": "router", "zid": str(session.zid()), "routers": routers,
+                                 "uptime_s": round(time.monotonic() - t0, 1)})
+                except OSError as exc:  # the router keeps routing; the healthcheck will say it
+                    log.warning("cannot write the health file %s: %s", health.path, exc)
+                    health = HealthFile("")
     finally:
+        health.clear()
         close_session(session, what="the router's session")
     log.info("router stopped")
     return 0
