@@ -13,9 +13,9 @@ COMPOSE_STAMP := $(VENV)/.t2h-compose
 
 # Debian packages the tests need, installed only when missing, as root: EGL/GL that franky-sim's MuJoCo
 # may load headless; openssl for the WAN test's certificates; iproute2 (ip netns) for the two-site tests;
-# chromium for the console's and the WebXR page's browser tests; podman, runc, netavark + aardvark-dns
+# chromium for the console's and the WebXR page's browser tests; podman, runc, netavark + aardvark-dns + iptables
 # (service names) and debootstrap (a base image without a registry) for the compose tests (tests/test_compose.py).
-TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium podman runc netavark aardvark-dns debootstrap
+TEST_DEBS := libegl1 libgl1 openssl iproute2 chromium podman runc netavark aardvark-dns iptables debootstrap
 # Go tools the tests need, installed with `go install` only when missing: Toxiproxy's server, the
 # fault proxy between the two sites of tests/test_sites.py (binary `server` in $(go env GOPATH)/bin).
 TOXIPROXY := github.com/Shopify/toxiproxy/v2/cmd/server@v2.11.0
