@@ -52,8 +52,10 @@ class SimDriver(TactileDriver):
             return None
         # Keep the cadence, but never burst to catch up after a stall.
         self._next = max(self._next + period, time.monotonic() - period)
-        stamp = self.clock.now_ns()
         img = self.gel.render(self.contact_source())
+        # stamped when the image exists, like a camera's buffer at dequeue (the exposure is over by
+        # then): the render (~0.4 ms with a contact) is the simulated exposure, not the pipeline's
+        stamp = self.clock.now_ns()
         frame = RawFrame(img, stamp, self._index)
         self._index += 1
         return frame
