@@ -95,6 +95,9 @@ class VariationImage(Message):
 
     SCHEMA = "t2h.VariationImage"
     VERSION = 1
+    #: one mono8 byte per pixel of the largest tactile frame, and its envelope (a QVGA image is 76.8 kB,
+    #: above the 64 KiB default)
+    MAX_BYTES = MAX_FRAME_BYTES // 3 + 4096
 
     header: Header  # stamp_ns = acquisition stamp of the tactile frame it was computed from
     sensor_id: Id

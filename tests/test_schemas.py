@@ -156,6 +156,19 @@ def test_bad_frame_payloads_raise_one_typed_error(name):
         decode(BAD_FRAMES[name], m.TactileFrame)
 
 
+def test_the_size_bounds_admit_the_largest_real_images():
+    """A VGA DIGIT frame and its variation image (mono8, 307,200 bytes) decode within their types' bounds
+    (the variation image used to be refused by the 64 KiB default, so no page ever showed one)."""
+    h = m.Header(seq=1, stamp_ns=1, source="haptics")
+    for side in ((240, 320), (480, 640)):
+        v = m.VariationImage(header=h, sensor_id="left", height=side[0], width=side[1], p=0.25,
+                             data=bytes(side[0] * side[1]))
+        assert decode(v.encode(), m.VariationImage).width == side[1]
+        f = m.TactileFrame(header=h, sensor_id="left", height=side[0], width=side[1], pixel_format="bgr8",
+                           encoding="raw", frame_index=1, data=bytes(side[0] * side[1] * 3))
+        assert decode(f.encode(), m.TactileFrame).height == side[0]
+
+
 def test_every_type_has_a_size_bound_checked_before_copying():
     assert m.TactileFrame.MAX_BYTES == m.MAX_FRAME_BYTES and m.SensorContact.MAX_BYTES == 64 * 1024
     big = envelope(body={"header": {"seq": 0, "stamp_ns": 1, "source": "x"}, "sensor_id": "left", "p": 0.5,
