@@ -126,7 +126,7 @@ def close_session(session: zenoh.Session, timeout_s: float = 3.0, what: str = "s
 #: process's memory would stay at its high-water mark after a flood.
 MMAP_THRESHOLD_BYTES = 4 * 1024 * 1024
 _M_MMAP_THRESHOLD = -3  # mallopt parameter (malloc.h)
-TRIM_THRESHOLD_BYTES = 16 * 1024 * 1024
+TRIM_THRESHOLD_BYTES = 4 * 1024 * 1024
 _M_TRIM_THRESHOLD = -1  # mallopt parameter (malloc.h)
 
 
@@ -136,7 +136,7 @@ def bound_allocator() -> bool:
     try:
         libc = ctypes.CDLL(None)
         # a fixed mmap threshold also freezes the trim threshold at 128 KiB: every frame-sized block
-        # freed at the heap's top would be given back and faulted in again; keep up to 16 MiB
+        # freed at the heap's top would be given back and faulted in again; keep up to 4 MiB
         trim = libc.mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
         return bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(trim)
     except (OSError, AttributeError):
