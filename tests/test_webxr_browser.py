@@ -357,7 +357,9 @@ def test_a_stalled_bridge_leaves_the_controller_vibrating_one_pulse_at_most(page
     """SIGSTOP: the socket stays open, nothing more comes (a dead link, a hung bridge): the page cannot know,
     and the last pulse ends by itself."""
     bridge = system.procs["bridge"]
-    t_begin = time.time()
+    # the wait below may match a pulse played up to 30 ms before it starts: what the page received from
+    # then on counts (the message behind that pulse included)
+    t_begin = time.time() - 0.1
     # stop it right after a pulse reached the page (so that it stops mid-vibration)
     wait_until(lambda: (c := page.evaluate("window.__fakeXR.calls")) and c[-1][1] > 0 and
                time.time() - c[-1][0] / 1000 < 0.03, 20, interval=0.005, what="the controller vibrating")
