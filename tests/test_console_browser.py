@@ -20,17 +20,12 @@ from playwright.sync_api import sync_playwright
 
 from t2h.schemas import keys
 from t2h.schemas.messages import HapticFeedback, RobotState, VariationImage
-from t2h.services.runtime.config import ZenohConfig
-from t2h.services.runtime.service import open_session
-from t2h.services.sim import objects
-from t2h.services.sim.scene import make_scene
 
 from .util import (
-    LOADED_WATCHDOG_MS,
     ROOT,
     Collector,
     Operator,
-    Proc,
+    SimStack,
     chromium,
     commander_has_stream,
     free_port,
@@ -49,46 +44,17 @@ def record(name: str, value: float) -> None:
     (OUT / "browser_figures.json").write_text(json.dumps(FIGURES, indent=2) + "\n")
 
 
-class System:
-    """The simulated system as processes (each stopped by its own PID)."""
+class System(SimStack):
+    """The simulated system with the autonomy and the console, as processes (each stopped by its own PID)."""
 
     def __init__(self, tmp):
-        self.tmp = tmp
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = {"T2H_ZENOH__CONNECT": json.dumps([self.endpoint])}
         self.console_port = free_port()
-        start = make_scene("grasp").gripper_start(objects.get("plum"))
-        self.start_width_m = start.width_m
-        self.args = {
-            "router": ["router", "--set", f'router.listen=["{self.endpoint}"]'],
-            "sensor": ["sensor", "--set", "sensor.default.driver=sim"],
-            "haptics": ["haptics", "--set", "haptics.calibrate_on_start=true"],
-            "autonomy": ["autonomy"],
-            "commander": ["commander", "--set", "commander.backend=kinematic",
-                          "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}",
-                          "--set", f"commander.kinematic.start_position_m={json.dumps(list(start.position_m))}",
-                          "--set", f"commander.kinematic.start_orientation_xyzw={json.dumps(list(start.orientation_xyzw))}",
-                          "--set", f"commander.kinematic.gripper_start_width_m={start.width_m:.4f}"],
-            "world": ["world", "--set", 'world.object="plum"', "--set", 'world.scene="grasp"'],
-            "console": ["console", "--set", f"console.port={self.console_port}"],
-        }
-        self.procs: dict[str, Proc] = {}
-        for name in self.args:
-            self.start(name)
-        self.session = open_session(ZenohConfig(mode="client", connect=[self.endpoint]))
-
-    def start(self, name: str) -> Proc:
-        self.procs[name] = Proc(self.args[name], env=self.env, log_path=self.tmp / f"{name}.log")
-        return self.procs[name]
+        super().__init__(tmp, {"autonomy": ["autonomy"],
+                               "console": ["console", "--set", f"console.port={self.console_port}"]})
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.console_port}/"
-
-    def close(self) -> None:
-        self.session.close()
-        for name in reversed(list(self.procs)):
-            self.procs[name].stop()
 
 
 @pytest.fixture(scope="module")

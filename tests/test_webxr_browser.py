@@ -32,12 +32,8 @@ from playwright.sync_api import sync_playwright
 from t2h.schemas import keys
 from t2h.schemas.messages import ControllerState, HapticFeedback, Health, RobotState
 from t2h.services.command.quest_bridge.tls import fingerprint_sha256
-from t2h.services.runtime.config import ZenohConfig
-from t2h.services.runtime.service import open_session
-from t2h.services.sim import objects
-from t2h.services.sim.scene import make_scene
 
-from .util import CHROMIUM, CHROMIUM_ARGS, LOADED_WATCHDOG_MS, ROOT, Collector, Proc, free_port, wait_until
+from .util import CHROMIUM, CHROMIUM_ARGS, LOADED_WATCHDOG_MS, ROOT, Collector, SimStack, free_port, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -135,41 +131,18 @@ def spki_sha256_b64(cert_pem: bytes) -> str:
     return base64.b64encode(hashlib.sha256(spki).digest()).decode()
 
 
-class System:
-    """The simulated system as processes (each stopped by its own PID)."""
+class System(SimStack):
+    """The simulated system with the Quest bridge serving its WebXR page, as processes (each stopped by its
+    own PID)."""
 
     def __init__(self, tmp):
-        self.tmp = tmp
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.env = {"T2H_ZENOH__CONNECT": json.dumps([self.endpoint])}
         self.webxr_port = free_port()
         self.cert = tmp / "webxr.crt"
-        start = make_scene("grasp").gripper_start(objects.get("plum"))
-        self.start_width_m = start.width_m
-        self.args = {
-            "router": ["router", "--set", f'router.listen=["{self.endpoint}"]'],
-            "sensor": ["sensor", "--set", "sensor.default.driver=sim"],
-            "haptics": ["haptics", "--set", "haptics.calibrate_on_start=true"],
-            "commander": ["commander", "--set", "commander.backend=kinematic",
-                          "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}",
-                          "--set", f"commander.kinematic.start_position_m={json.dumps(list(start.position_m))}",
-                          "--set", f"commander.kinematic.start_orientation_xyzw={json.dumps(list(start.orientation_xyzw))}",
-                          "--set", f"commander.kinematic.gripper_start_width_m={start.width_m:.4f}"],
-            "world": ["world", "--set", 'world.object="plum"', "--set", 'world.scene="grasp"'],
-            "bridge": ["quest-webxr", "--set", 'quest_bridge.host="127.0.0.1"', "--set", f"quest_bridge.port={free_port()}",
-                       "--set", f"quest_bridge.webxr.port={self.webxr_port}", "--set", "health_rate_hz=5",
-                       "--set", f'quest_bridge.webxr.certificate="{self.cert}"', "--set", 'quest_bridge.pairing_store=""'],
-        }
-        self.procs: dict[str, Proc] = {}
-        for name in self.args:
-            self.procs[name] = Proc(self.args[name], env=self.env, log_path=tmp / f"{name}.log")
-        self.session = open_session(ZenohConfig(mode="client", connect=[self.endpoint]))
         self.url = f"https://127.0.0.1:{self.webxr_port}/"
-
-    def close(self) -> None:
-        self.session.close()
-        for name in reversed(list(self.procs)):
-            self.procs[name].stop()
+        super().__init__(tmp, {"bridge": [
+            "quest-webxr", "--set", 'quest_bridge.host="127.0.0.1"', "--set", f"quest_bridge.port={free_port()}",
+            "--set", f"quest_bridge.webxr.port={self.webxr_port}", "--set", "health_rate_hz=5",
+            "--set", f'quest_bridge.webxr.certificate="{self.cert}"', "--set", 'quest_bridge.pairing_store=""']})
 
 
 @pytest.fixture(scope="module")

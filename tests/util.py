@@ -494,3 +494,54 @@ def chromium(playwright, user_data_dir: Path, width: int = 1400, height: int = 1
     return playwright.chromium.launch_persistent_context(
         str(user_data_dir), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
         viewport={"width": width, "height": height})
+
+
+class SimStack:
+    """The simulated loop as processes on free loopback ports: router, simulated DIGITs, haptics
+    (calibrating on start), kinematic commander and world with the plum between open fingers, then
+    ``extra`` services (name -> ``t2h`` arguments, in start order). Each stopped by its own PID."""
+
+    def __init__(self, tmp: Path, extra: dict[str, list[str]]):
+        import json
+
+        from t2h.services.sim import objects
+        from t2h.services.sim.scene import make_scene
+
+        self.tmp = tmp
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.env = {"T2H_ZENOH__CONNECT": json.dumps([self.endpoint])}
+        start = make_scene("grasp").gripper_start(objects.get("plum"))
+        self.start_width_m = start.width_m
+        self.args = {
+            "router": ["router", "--set", f'router.listen=["{self.endpoint}"]'],
+            "sensor": ["sensor", "--set", "sensor.default.driver=sim"],
+            "haptics": ["haptics", "--set", "haptics.calibrate_on_start=true"],
+            "commander": ["commander", "--set", "commander.backend=kinematic",
+                          "--set", f"commander.safety.watchdog_timeout_ms={LOADED_WATCHDOG_MS}",
+                          "--set", f"commander.kinematic.start_position_m={json.dumps(list(start.position_m))}",
+                          "--set", f"commander.kinematic.start_orientation_xyzw={json.dumps(list(start.orientation_xyzw))}",
+                          "--set", f"commander.kinematic.gripper_start_width_m={start.width_m:.4f}"],
+            "world": ["world", "--set", 'world.object="plum"', "--set", 'world.scene="grasp"'],
+            **extra,
+        }
+        self.procs: dict[str, Proc] = {}
+        try:
+            for name in self.args:
+                self.start(name)
+            self.session = open_session(ZenohConfig(mode="client", connect=[self.endpoint]))
+        except BaseException:
+            self._stop_procs()
+            raise
+
+    def start(self, name: str) -> Proc:
+        self.procs[name] = Proc(self.args[name], env=self.env, log_path=self.tmp / f"{name}.log")
+        return self.procs[name]
+
+    def _stop_procs(self) -> None:
+        for name in reversed(list(self.procs)):
+            self.procs[name].stop()
+
+    def close(self) -> None:
+        self.session.close()
+        self._stop_procs()
+
