@@ -47,7 +47,8 @@ class Stack:
 
     def start(self) -> None:
         up = self.procs.t2h("up", ["up", "--sim", "--router", self.endpoint, "--quest-host", "127.0.0.1",
-                                   "--quest-port", str(self.quest_port), "--logs", str(self.log_dir / "services"),
+                                   "--quest-port", str(self.quest_port), "--console-port", str(free_port()),
+                                   "--webxr-port", str(free_port()), "--logs", str(self.log_dir / "services"),
                                    *self.extra_args])
         wait_for(lambda: "T2H is up" in up.log_path.read_text(errors="replace"), 120, "t2h up", self.procs)
         self.session = open_session(ZenohConfig(mode="client", connect=[self.endpoint]))
