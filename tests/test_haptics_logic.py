@@ -429,6 +429,19 @@ def test_a_late_sensor_is_used_with_its_newest_frame_and_named():
     assert len(r.published(r.frame("right", 2, arrive_ms=1))) == 1
 
 
+def test_pair_wait_lets_a_pair_wait_longer_for_a_delayed_frame():
+    """haptics.pair_wait_ms (a lockstep replay): arrival time no longer makes a sensor late; the stamps
+    still decide which frames are a pair."""
+    r = Pairs(pair_wait_ms=2000, frame_max_age_ms=600000)  # as a lockstep replay sets them
+    r.prime()
+    r.frame("left", 0)
+    assert r.logic.next_due_ns() == r.clock() + 2000 * MS + 1
+    r.clock.advance_ms(1500)
+    assert r.logic.poll(r.clock()) == []  # half a frame period is long past: still waiting
+    fb = r.published(r.frame("right", 0))
+    assert len(fb) == 1 and fb[0].late_sensors == [] and fb[0].frame_stamps_ns == {"left": T0, "right": T0}
+
+
 def test_the_next_frame_of_a_sensor_closes_an_incomplete_pair_first():
     r = Pairs()
     r.prime()

@@ -22,6 +22,10 @@ class HapticsConfig(Frozen):
                              "of each other by acquisition stamp; a late sensor is used with its newest frame and "
                              "listed in late_sensors); 'latest' = one feedback per frame of any sensor with every "
                              "sensor's newest p (sensors at different rates, or without a common clock)")
+    pair_wait_ms: float = Field(
+        0.0, ge=0, le=600000, description="how long an incomplete frame pair waits for its other sensors after its "
+                                          "first frame arrived [ms]; 0 = half a frame period (real time; a replay "
+                                          "in lockstep waits longer: arrival times there mean nothing)")
     opencv_threads: int = Field(
         1, ge=0, le=64, description="OpenCV worker threads for Algorithm 1 (0 = OpenCV's default pool; 1 = no pool: "
                                     "a frame is too small to split, a pool costs CPU without lowering latency)")

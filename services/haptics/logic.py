@@ -253,7 +253,8 @@ class FramePairer:
     updates its sensor).
     """
 
-    def __init__(self, sensors: list[str]):
+    def __init__(self, sensors: list[str], wait_ns: int = 0):
+        self.wait_ns = wait_ns  # how long an open pair waits by arrival time (0: the stamp tolerance)
         self.open: OpenPair | None = None
         self.last_anchor_ns: int | None = None
         self._last_stamp: dict[str, int] = {}
@@ -301,7 +302,7 @@ class FramePairer:
 
     def due_ns(self) -> int | None:
         """When the open pair stops waiting for its late sensors (monotonic ns), None if none is open."""
-        return None if self.open is None else self.open.first_arrival_ns + self.tolerance_ns() + 1
+        return None if self.open is None else self.open.first_arrival_ns + (self.wait_ns or self.tolerance_ns()) + 1
 
     def publish(self) -> OpenPair:
         """The open pair is published (complete or not): it closes."""
@@ -354,7 +355,7 @@ class HapticsLogic:
         self.robot_max_age_ns = ms_to_ns(cfg.robot_state_max_age_ms)
         #: when a feedback is published: the authors' code's timing, one per frame, or one per pair
         self.timing = "authors-code" if cfg.compat == "authors-code" else cfg.pairing
-        self.pairer = FramePairer(list(cfg.sensors))
+        self.pairer = FramePairer(list(cfg.sensors), ms_to_ns(cfg.pair_wait_ms))
         self.late_pairs = 0  # pairs published with at least one late sensor
 
     # ---- the stored calibration and the guard ---------------------------------------------------

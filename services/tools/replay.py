@@ -66,7 +66,10 @@ DEFAULT_KEYS = ["tactile/**", "haptics/**", "autonomy/**", "robot/**", "sim/**"]
 #: answer, must not make an input stale nor run out a timeout. The results are the recording's as long
 #: as no such rule fired in it (the sample session is recorded with the tightening timeout off for that
 #: reason; a recording in which one fired replays differently there). A user's --set still wins.
-NOT_REAL_TIME = {"haptics": ["haptics.frame_max_age_ms=600000", "haptics.calibration_timeout_s=600"],
+NOT_REAL_TIME = {"haptics": ["haptics.frame_max_age_ms=600000", "haptics.calibration_timeout_s=600",
+                             # a group's second frame delayed by this machine is not late (it was not so in the
+                             # recording): the pair waits for it (within the lockstep's ack timeout)
+                             "haptics.pair_wait_ms=2000"],
                  "autonomy": ["autonomy.frame_max_age_ms=600000", "autonomy.contact_max_age_ms=600000",
                               "autonomy.robot_max_age_ms=600000", "autonomy.tighten_timeout_ms=600000"]}
 #: Fresh services: nothing read from, or written to, the calibration a real system keeps on disk (a
