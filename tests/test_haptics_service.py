@@ -238,8 +238,13 @@ def test_garbage_on_every_input_does_not_stop_the_service(haptics, sources, zses
     assert haptics.health_message().counters["left_shape_rejects"] >= 1
     n = len(fb.items)
     wait_until(lambda: len(fb.items) > n + 20, what="feedback continues")
-    # nothing was lost: still calibrated, both sensors live, the same feedback for the same press
-    after = fb.since(time.monotonic() - 0.3)
+    # the stray frames may have crowded out left's real ones (a latest-value input) until it stopped: once
+    # the feedback is fresh again, nothing was lost: still calibrated, both sensors live, the same feedback
+    # for the same press
+    wait_until(lambda: (m := fb.last()).state == "active" and not m.stale_sensors, what="fresh feedback again")
+    t_fresh = time.monotonic()
+    wait_until(lambda: len(fb.since(t_fresh)) >= 10, what="feedback after it")
+    after = fb.since(t_fresh)
     assert after and all(m.state == "active" and not m.stale_sensors for m in after)
     assert after[-1].p == pytest.approx(before, rel=0.2)
     assert haptics.logic.calibrator.state == "calibrated"
