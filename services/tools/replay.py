@@ -331,7 +331,13 @@ class Replayer:
         if pub is None:
             spec = keys.spec_of(self.source.robot, key)
             qos = spec.qos if spec is not None else keys.STATE
-            pub = self.pubs[key] = self.session.declare_publisher(key, **qos.publisher_kwargs())
+            kwargs = qos.publisher_kwargs()
+            if self.results is not None:
+                # lockstep: every message is waited for, so none may be dropped under congestion (a frame
+                # lost on a loaded machine left the autonomy one sample short: every later step then waited
+                # out its ack timeout)
+                kwargs["congestion_control"] = zenoh.CongestionControl.BLOCK
+            pub = self.pubs[key] = self.session.declare_publisher(key, **kwargs)
         return pub
 
     def _due(self, log_ns: int) -> None:
