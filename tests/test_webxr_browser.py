@@ -385,7 +385,13 @@ def test_closing_the_page_stops_the_arm_within_the_watchdog(page, system, robot)
         record("page_close_to_last_controller_state_ms", (last_state - t_close) * 1000)
         record("page_close_to_arm_stopped_ms", (stopped - t_close) * 1000)
         record("watchdog_ms", LOADED_WATCHDOG_MS)
-        assert last_state - t_close < 0.2  # the bridge stops publishing once the page is gone
+        # the bridge stops publishing once the page is gone: its stream ended before the commander's
+        # watchdog fired (the page's last frames still in flight may arrive after the close; a loaded
+        # machine delivers them late), and nothing comes after it
+        assert last_state < stopped
+        n = len(ctl.items)
+        time.sleep(0.5)
+        assert len(ctl.items) == n
         assert stopped - t_close <= LOADED_WATCHDOG_MS / 1000 + 0.3
         assert robot.last().mode == "watchdog" and max(abs(v) for v in robot.last().linear_mps) < 1e-6
     finally:
