@@ -102,6 +102,18 @@ class Engine:
             out["pods"] = [p for p in self._names("pod", "ls", "--format", "{{.Name}}") if p == f"pod_{project}"]
         return out
 
+    def save_logs(self, project: str, dest: Path) -> list[Path]:
+        """Every container of ``project``: its log (stdout and stderr, timestamps) to ``dest``/<container>.log,
+        for a failed test to be read afterwards."""
+        dest.mkdir(parents=True, exist_ok=True)
+        out = []
+        for c in self.project(project)["containers"]:
+            r = self.cli("logs", "--timestamps", c, check=False, timeout=60)
+            path = dest / f"{c}.log"
+            path.write_text(r.stdout + r.stderr)
+            out.append(path)
+        return out
+
     def _names(self, *args: str) -> list[str]:
         return [line for line in self.cli(*args).stdout.split() if line]
 

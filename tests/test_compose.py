@@ -27,6 +27,7 @@ Figures (build, up, restart times, image size, healthcheck CPU) go to out/test_c
 """
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import os
@@ -116,6 +117,23 @@ def observer(checkout: Checkout, env: dict[str, str]):
                                     password_file=str(checkout.certs / "operator.password")))
 
 
+@contextlib.contextmanager
+def logs_kept_on_failure(engine: Engine, test: str, *projects: str):
+    """A failing block leaves every container's log of ``projects`` in out/compose-logs/<test>/ (the
+    containers are gone after compose-down; the log says what the services saw)."""
+    try:
+        yield
+    except BaseException:
+        dest = ROOT / "out" / "compose-logs" / test
+        for project in projects:
+            try:
+                engine.save_logs(project, dest)
+            except Exception as exc:  # the failure itself matters more than its logs
+                print(f"could not save the logs of {project}: {exc}")
+        print(f"container logs: {dest}")
+        raise
+
+
 def leftovers(engine: Engine, project: str) -> dict[str, list[str]]:
     return {k: v for k, v in engine.project(project).items() if v}
 
@@ -163,15 +181,25 @@ class Loop:
 
     def calibrate(self, timeout: float = 60) -> CalibrationStatus:
         """B pressed until the haptics service starts a calibration (the commander relays it), then
-        released; the calibration's result."""
+        released; the new calibration's result. The haptics service repeats its status (the last
+        calibration's, freshly stamped) once a second: a new one is told by its state "calibrating"
+        or by a calibration id other than the last one's."""
         commander_has_stream(self.robot, timeout=timeout)
         self.open_width_m = self.open_width_m or self.robot.last().gripper_width_m
+        before = wait_until(self.calib.last, timeout=timeout, what="the haptics service's calibration status")
         t0 = time.time_ns()
+        old_id = before.calibration_id if before is not None else None
+
+        def new(m: CalibrationStatus) -> bool:
+            return m.header.stamp_ns >= t0 and (m.state == "calibrating" or
+                                                (m.state == "calibrated" and m.calibration_id != old_id))
+
         self.app.set_inputs("right", upper=True)
-        wait_until(lambda: any(m.header.stamp_ns >= t0 and m.state in ("calibrating", "calibrated")
-                               for m in self.calib.msgs()), timeout=timeout, what="the calibration to start")
+        wait_until(lambda: any(new(m) for m in self.calib.msgs()), timeout=timeout, what="the calibration to start")
         self.app.set_inputs("right", upper=False)
-        return wait_until(lambda: self.calibrated_since(t0), timeout=timeout, what="the calibration's result")
+        return wait_until(lambda: next((m for m in reversed(self.calib.msgs())
+                                        if new(m) and m.state == "calibrated"), None),
+                          timeout=timeout, what="the calibration's result")
 
     def _hold(self, trigger: str, done, timeout: float, what: str):
         """Hold a trigger until ``done()``. A loaded machine can trip the commander's watchdog
@@ -246,13 +274,21 @@ def wan(engine, run):
 def lab(engine, run, checkout, image, wan, tmp_path_factory):
     """`make compose-up`: the simulated stack (robot site + operator) of a fresh clone, started once
     for every test below. It doubles as the robot site of the WAN pair: on the "internet" it offers
-    only a gateway that forwards its router's TLS port (as a site's firewall would)."""
+    only a gateway that forwards its router's TLS port (as a site's firewall would).
+
+    The gateway dials the router by a name of the robot site alone (robot-router): the operator
+    site's router also joins the "internet" under its service name, router, and a container on two
+    networks asks one network's DNS for a name both know: "router" then meant the operator's own
+    router in some runs (the link never came up; the operator site's router does not listen on 7448)."""
     gateway = _overlay(tmp_path_factory.mktemp("overlays") / "robot-wan.yaml", f"""
 services:
+  router:
+    networks:
+      default: {{aliases: [robot-router]}}
   wan-gateway:
     image: {image}
     restart: unless-stopped
-    command: ["wan-proxy", "--listen", "0.0.0.0:7448", "--target", "router:7448"]
+    command: ["wan-proxy", "--listen", "0.0.0.0:7448", "--target", "robot-router:7448"]
     networks:
       default: {{}}
       wan: {{aliases: [robot-site]}}
@@ -351,14 +387,15 @@ def test_a_healthcheck_costs_a_few_ms_of_cpu(engine, lab):
     assert check_ms < zenoh_ms / 10
 
 
-def test_the_quest_app_calibrates_squeezes_the_plum_and_feels_it(checkout, lab):
+def test_the_quest_app_calibrates_squeezes_the_plum_and_feels_it(engine, checkout, lab):
     session = observer(checkout, lab["env"])
     loop = None
     try:
-        loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
-        status = loop.calibrate()
-        assert set(status.sensors) == {"left", "right"}
-        FIGURES["lab_felt_s"] = round(loop.squeeze_and_feel(), 2)
+        with logs_kept_on_failure(engine, "quest_app", lab["env"]["T2H_PROJECT"]):
+            loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
+            status = loop.calibrate()
+            assert set(status.sensors) == {"left", "right"}
+            FIGURES["lab_felt_s"] = round(loop.squeeze_and_feel(), 2)
     finally:
         if loop is not None:
             loop.close()
@@ -384,30 +421,31 @@ def test_a_killed_haptics_process_is_restarted_and_the_feel_returns(engine, chec
     session = observer(checkout, lab["env"])
     loop = None
     try:
-        loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
-        made = loop.calibrate()
-        loop.squeeze_and_feel()
-        pid = engine.host_pid(haptics)
-        restarts = engine.inspect(haptics)["RestartCount"]
-        t_kill, t_kill_ns = time.monotonic(), time.time_ns()
-        os.kill(pid, signal.SIGKILL)  # the service crashes (a user's `stop`/`kill` would not be restarted)
-        wait_until(lambda: engine.host_pid(haptics) not in (0, pid), timeout=60, interval=0.2,
-                   what="the restart policy to start haptics again")
-        FIGURES["haptics_restarted_s"] = round(time.monotonic() - t_kill, 1)
-        assert engine.inspect(haptics)["RestartCount"] == restarts + 1
-        wait_until(lambda: engine.healthy(haptics), timeout=60, interval=0.5, what="haptics healthy again")
-        FIGURES["haptics_healthy_again_s"] = round(time.monotonic() - t_kill, 1)
-        # healthy on the new process's own file (the healthcheck refuses one of an earlier start)
-        health = json.loads(engine.cli("exec", haptics, "cat", "/tmp/t2h-health").stdout.splitlines()[1])
-        assert health["service"] == "haptics" and health["uptime_s"] < time.monotonic() - t_kill
-        # the calibration kept: the restarted service resumes the stored one (its state volume), the
-        # same calibration, without calibrating again (deploy/t2h.toml's calibrate_on_start keeps it)
-        resumed = wait_until(lambda: loop.calibrated_since(t_kill_ns), timeout=60, what="the restarted haptics calibrated")
-        assert resumed.calibration_id == made.calibration_id, resumed
-        assert f"stored calibration {made.calibration_id}" in resumed.message, resumed.message
-        assert not [m for m in loop.calib.msgs() if m.header.stamp_ns >= t_kill_ns and m.state == "calibrating"]
-        loop.squeeze_and_feel()
-        FIGURES["kill_to_feel_s"] = round(time.monotonic() - t_kill, 1)
+        with logs_kept_on_failure(engine, "haptics_killed", lab["env"]["T2H_PROJECT"]):
+            loop = Loop(session, int(lab["env"]["QUEST_PORT"]))
+            made = loop.calibrate()
+            loop.squeeze_and_feel()
+            pid = engine.host_pid(haptics)
+            restarts = engine.inspect(haptics)["RestartCount"]
+            t_kill, t_kill_ns = time.monotonic(), time.time_ns()
+            os.kill(pid, signal.SIGKILL)  # the service crashes (a user's `stop`/`kill` would not be restarted)
+            wait_until(lambda: engine.host_pid(haptics) not in (0, pid), timeout=60, interval=0.2,
+                       what="the restart policy to start haptics again")
+            FIGURES["haptics_restarted_s"] = round(time.monotonic() - t_kill, 1)
+            assert engine.inspect(haptics)["RestartCount"] == restarts + 1
+            wait_until(lambda: engine.healthy(haptics), timeout=60, interval=0.5, what="haptics healthy again")
+            FIGURES["haptics_healthy_again_s"] = round(time.monotonic() - t_kill, 1)
+            # healthy on the new process's own file (the healthcheck refuses one of an earlier start)
+            health = json.loads(engine.cli("exec", haptics, "cat", "/tmp/t2h-health").stdout.splitlines()[1])
+            assert health["service"] == "haptics" and health["uptime_s"] < time.monotonic() - t_kill
+            # the calibration kept: the restarted service resumes the stored one (its state volume), the
+            # same calibration, without calibrating again (deploy/t2h.toml's calibrate_on_start keeps it)
+            resumed = wait_until(lambda: loop.calibrated_since(t_kill_ns), timeout=60, what="the restarted haptics calibrated")
+            assert resumed.calibration_id == made.calibration_id, resumed
+            assert f"stored calibration {made.calibration_id}" in resumed.message, resumed.message
+            assert not [m for m in loop.calib.msgs() if m.header.stamp_ns >= t_kill_ns and m.state == "calibrating"]
+            loop.squeeze_and_feel()
+            FIGURES["kill_to_feel_s"] = round(time.monotonic() - t_kill, 1)
     finally:
         if loop is not None:
             loop.close()
@@ -433,42 +471,43 @@ networks:
 """))
     session = loop = None
     try:
-        t0 = time.monotonic()
-        checkout.compose_sh("up", "operator-site", env=operator_env, timeout=600)
-        FIGURES["operator_site_up_s"] = round(time.monotonic() - t0, 1)
-        robot_c = containers_of(engine, robot_env["T2H_PROJECT"])
-        operator_c = containers_of(engine, operator_env["T2H_PROJECT"])
-        assert set(operator_c) == {"router", "quest-bridge"}
-        on_wan = {c for c in (*robot_c.values(), *operator_c.values()) if wan in (engine.inspect(c)["NetworkSettings"].get("Networks") or {})}
-        assert on_wan == {robot_c["wan-gateway"], operator_c["router"]}
+        with logs_kept_on_failure(engine, "wan_pair", robot_env["T2H_PROJECT"], operator_env["T2H_PROJECT"]):
+            t0 = time.monotonic()
+            checkout.compose_sh("up", "operator-site", env=operator_env, timeout=600)
+            FIGURES["operator_site_up_s"] = round(time.monotonic() - t0, 1)
+            robot_c = containers_of(engine, robot_env["T2H_PROJECT"])
+            operator_c = containers_of(engine, operator_env["T2H_PROJECT"])
+            assert set(operator_c) == {"router", "quest-bridge"}
+            on_wan = {c for c in (*robot_c.values(), *operator_c.values()) if wan in (engine.inspect(c)["NetworkSettings"].get("Networks") or {})}
+            assert on_wan == {robot_c["wan-gateway"], operator_c["router"]}
 
-        # the operator at the operator site calibrates, squeezes the plum at the robot site and feels it
-        session = observer(checkout, robot_env)
-        loop = Loop(session, int(operator_env["QUEST_PORT"]))
-        loop.calibrate()
-        FIGURES["wan_felt_s"] = round(loop.squeeze_and_feel(), 2)
+            # the operator at the operator site calibrates, squeezes the plum at the robot site and feels it
+            session = observer(checkout, robot_env)
+            loop = Loop(session, int(operator_env["QUEST_PORT"]))
+            loop.calibrate()
+            FIGURES["wan_felt_s"] = round(loop.squeeze_and_feel(), 2)
 
-        operator_net = f"{operator_env['T2H_PROJECT']}_default"
-        robot_ip = engine.inspect(robot_c["router"])["NetworkSettings"]["Networks"][f"{robot_env['T2H_PROJECT']}_default"]["IPAddress"]
+            operator_net = f"{operator_env['T2H_PROJECT']}_default"
+            robot_ip = engine.inspect(robot_c["router"])["NetworkSettings"]["Networks"][f"{robot_env['T2H_PROJECT']}_default"]["IPAddress"]
 
-        def probe(network: str, endpoint: str, credentials: bool = False) -> int:
-            """``t2h health --router`` from a container of its own on ``network``: 0 if a session opens."""
-            args = ["run", "--rm", "--name", f"{run}-probe-{free_port()}", "--network", network]
-            if credentials:
-                args += ["-e", "T2H_ZENOH__USER=operator", "-e", "T2H_ZENOH__PASSWORD_FILE=/etc/t2h/certs/operator.password",
-                         "-v", f"{checkout.certs / 'operator.password'}:/etc/t2h/certs/operator.password:ro"]
-            args += [image, "health", "--router", "--timeout", "3", "--set", f'zenoh.connect=["{endpoint}"]']
-            return engine.cli(*args, check=False, timeout=120).returncode
+            def probe(network: str, endpoint: str, credentials: bool = False) -> int:
+                """``t2h health --router`` from a container of its own on ``network``: 0 if a session opens."""
+                args = ["run", "--rm", "--name", f"{run}-probe-{free_port()}", "--network", network]
+                if credentials:
+                    args += ["-e", "T2H_ZENOH__USER=operator", "-e", "T2H_ZENOH__PASSWORD_FILE=/etc/t2h/certs/operator.password",
+                             "-v", f"{checkout.certs / 'operator.password'}:/etc/t2h/certs/operator.password:ro"]
+                args += [image, "health", "--router", "--timeout", "3", "--set", f'zenoh.connect=["{endpoint}"]']
+                return engine.cli(*args, check=False, timeout=120).returncode
 
-        # the control: with the operator's password a client on the operator network opens a session
-        assert probe(operator_net, "tcp/router:7447", credentials=True) == 0
-        # without credentials, nothing: not the operator site's router, not the robot site by name or address
-        assert probe(operator_net, "tcp/router:7447") == 1
-        assert probe(operator_net, "tls/robot-site:7448") == 1
-        assert probe(operator_net, f"tcp/{robot_ip}:7447") == 1
-        assert probe(operator_net, f"tls/{robot_ip}:7448") == 1
-        # and on the "internet" the gateway offers the TLS port alone: no plain TCP to the robot site
-        assert probe(wan, "tcp/robot-site:7447", credentials=True) == 1
+            # the control: with the operator's password a client on the operator network opens a session
+            assert probe(operator_net, "tcp/router:7447", credentials=True) == 0
+            # without credentials, nothing: not the operator site's router, not the robot site by name or address
+            assert probe(operator_net, "tcp/router:7447") == 1
+            assert probe(operator_net, "tls/robot-site:7448") == 1
+            assert probe(operator_net, f"tcp/{robot_ip}:7447") == 1
+            assert probe(operator_net, f"tls/{robot_ip}:7448") == 1
+            # and on the "internet" the gateway offers the TLS port alone: no plain TCP to the robot site
+            assert probe(wan, "tcp/robot-site:7447", credentials=True) == 1
     finally:
         if loop is not None:
             loop.close()

@@ -11,6 +11,7 @@ across real network namespaces through Toxiproxy, with every service of both sit
 """
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -101,6 +102,10 @@ def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
         # robot state crosses the TLS link through the proxy
         wait_until(lambda: at_operator.count(), timeout=40, what="robot state at the operator site")
         assert proxy.counters["connections"] >= 1 and proxy.counters["bytes"] > 0
+        # the operator router says which router it is linked to (the robot site's, by its id)
+        robot_zid = re.search(r"router (\w+) listening on", procs[0].output()).group(1)
+        wait_until(lambda: f"linked to router {robot_zid}" in procs[1].output(), timeout=10,
+                   what="the operator router logging its link")
         time.sleep(1.0)
         lat_ms = sorted((rx - st.header.stamp_ns) / 1e6 for rx, st in list(at_operator.items)[-50:])
         assert lat_ms[len(lat_ms) // 2] >= DELAY_MS  # one link delay at least
@@ -122,12 +127,16 @@ def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
         wait_until(lambda: all(abs(v) < 1e-9 for v in at_robot.last().linear_mps), timeout=5, what="zero twist")
         assert stopped_after < WATCHDOG_MS / 1000 + 1.0  # watchdog + deceleration, on a loaded machine
         x_stop = at_robot.last().position_m[0]
+        wait_until(lambda: f"link to router {robot_zid} lost" in procs[1].output(), timeout=30,
+                   what="the operator router logging the lost link")
         time.sleep(0.5)
         assert abs(at_robot.last().position_m[0] - x_stop) < 1e-6  # stays stopped
         # the link comes back: routers reconnect and teleoperation resumes
         proxy.restore()
         n = at_operator.count()
         wait_until(lambda: at_operator.count() > n + 10, timeout=40, what="robot state across the restored link")
+        wait_until(lambda: procs[1].output().count(f"linked to router {robot_zid}") == 2, timeout=10,
+                   what="the operator router logging the link again")
         op.a = False  # after a watchdog stop the deadman must be pressed again (mapping rule)
         wait_until(lambda: at_robot.last().last_command_age_ms is not None and at_robot.last().last_command_age_ms < 100,
                    timeout=20, what="controller state reaching the commander again")
@@ -178,4 +187,66 @@ def test_wan_proxy_cli_delays_and_stops_on_sigterm(tmp_path):
             p.kill()
             p.wait(5)
         p.stdout.close()
+        echo.close()
+
+
+def test_wan_proxy_forgets_ended_connections_and_refuses_beyond_its_bound():
+    """A connection whose two sides have ended is closed and forgotten (no sockets kept for the
+    proxy's lifetime); more than ``max_connections`` at once are refused; a slow reader's queue
+    stays bounded (the reader stops reading, the sender blocks)."""
+    import socket
+    echo = socket.create_server(("127.0.0.1", 0))
+    echo.settimeout(5)
+    stop = threading.Event()
+
+    def serve():
+        while not stop.is_set():
+            try:
+                conn, _ = echo.accept()
+            except OSError:
+                return
+            threading.Thread(target=_echo, args=(conn,), daemon=True).start()
+
+    def _echo(conn):
+        with conn:
+            try:
+                while data := conn.recv(65536):
+                    conn.sendall(data)
+            except OSError:
+                pass
+
+    threading.Thread(target=serve, daemon=True).start()
+    proxy = WanProxy(("127.0.0.1", 0), echo.getsockname()[:2], max_connections=3, max_queue_bytes=65536).start()
+    try:
+        clients = [socket.create_connection(proxy.address, timeout=5) for _ in range(3)]
+        for c in clients:
+            c.sendall(b"x")
+            assert c.recv(1) == b"x"
+        assert proxy.open_connections == 3
+        # the fourth is accepted by the kernel, then closed by the proxy without a byte
+        extra = socket.create_connection(proxy.address, timeout=5)
+        assert extra.recv(1) == b""
+        extra.close()
+        wait_until(lambda: proxy.counters["refused"] == 1, timeout=5, what="the refusal counted")
+        for c in clients:
+            c.close()
+        wait_until(lambda: proxy.open_connections == 0, timeout=10, what="ended connections forgotten")
+        # a client that sends and never reads: the echo's answers fill the proxy's bounded queue,
+        # the proxy stops reading from the echo, the echo stops reading from the proxy, and the
+        # client's own send blocks (TCP backpressure, not an unbounded buffer in the proxy)
+        slow = socket.create_connection(proxy.address, timeout=5)
+        slow.settimeout(3)
+        sent = 0
+        with pytest.raises(socket.timeout):
+            while sent < 512 << 20:
+                sent += slow.send(b"y" * 65536)
+        assert sent < 256 << 20, f"{sent} bytes accepted: nothing pushed back"
+        with proxy.lock:
+            queued = [p.queued_bytes for conn in proxy.conns for p in (conn.up, conn.down)]
+        assert max(queued) <= 65536 + 65536, queued  # the bound plus one read
+        slow.close()
+        wait_until(lambda: proxy.open_connections == 0, timeout=10, what="the slow connection forgotten")
+    finally:
+        stop.set()
+        proxy.stop()
         echo.close()

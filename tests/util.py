@@ -469,13 +469,16 @@ def wait_stamped(watch: Collector, span_s: float, since_ns: int | None = None, t
     return wait_until(lambda: stamped_window(watch, t0, span_s), timeout=timeout, what=what)
 
 
-def commander_has_stream(robot: Collector[RobotState], timeout: float = 15.0) -> RobotState:
-    """Wait until the commander's robot state shows it receives the operator's controller stream.
+def commander_has_stream(robot: Collector[RobotState], timeout: float = 15.0, max_age_ms: float = 500.0) -> RobotState:
+    """Wait until the commander's robot state shows it receives the operator's controller stream now.
 
     A button the commander first sees held does nothing until it has been seen released (and B is
     edge-triggered): a press sent before the commander has the stream can be lost. While the test's
-    operator sends nothing pressed, a reported command age means a release has been seen."""
-    return wait_until(lambda: (s := robot.last()) is not None and s.last_command_age_ms is not None and s,
+    operator sends nothing pressed, a reported command age means a release has been seen. The age
+    must be recent (``max_age_ms``): a commander that had another operator's stream before (an
+    earlier test on a shared stack) reports the age of that stream's last sample."""
+    return wait_until(lambda: (s := robot.last()) is not None and s.last_command_age_ms is not None
+                      and s.last_command_age_ms < max_age_ms and s,
                       timeout=timeout, what="the commander receiving the operator's stream")
 
 

@@ -127,11 +127,21 @@ def main(argv: list[str] | None = None) -> int:
         # blocked in an untimed wait, so its handler would not run (seen as a router killed after the
         # launcher's grace period). The health file (container healthcheck) is rewritten while the
         # Zenoh runtime answers.
-        period_s, next_beat = 1.0 / settings.health_rate_hz, 0.0
+        # The routers this one is linked to are logged as they come and go (a remote site's link
+        # up or down: the first thing to look at when an operator site feels nothing).
+        period_s, next_beat = min(1.0, 1.0 / settings.health_rate_hz), 0.0
+        linked: set[str] = set()
         while not stop.wait(min(0.25, period_s)):
-            if health and time.monotonic() >= next_beat:
+            if time.monotonic() >= next_beat:
                 next_beat = time.monotonic() + period_s
-                routers = [str(z) for z in session.info.routers_zid()]
+                routers = sorted(str(z) for z in session.info.routers_zid())
+                for z in sorted(set(routers) - linked):
+                    log.info("linked to router %s", z)
+                for z in sorted(linked - set(routers)):
+                    log.warning("link to router %s lost", z)
+                linked = set(routers)
+                if not health:
+                    continue
                 try:
                     health.beat({"service": "router", "zid": str(session.zid()), "routers": routers,
                                  "uptime_s": round(time.monotonic() - t0, 1)})

@@ -9,6 +9,10 @@ would do this below TCP; this proxy needs no privileges and works in containers.
     t2h wan-proxy --listen 127.0.0.1:7448 --target 10.0.0.2:7448 --delay-ms 40 --jitter-ms 10
 
 Works with TLS links too (it forwards bytes; the routers' mTLS runs end to end through it).
+
+Bounded: at most ``max_connections`` at once (more are refused and counted), at most
+``max_queue_bytes`` waiting per direction (the reader then stops reading, so the sender's TCP
+window closes as a slow link's would), and a finished connection's sockets are closed and forgotten.
 """
 from __future__ import annotations
 
@@ -35,9 +39,10 @@ def _addr(text: str) -> tuple[str, int]:
 class _Pipe:
     """One direction of one connection: read from src, release each chunk at its due time to dst."""
 
-    def __init__(self, proxy: "WanProxy", src: socket.socket, dst: socket.socket, name: str):
-        self.proxy, self.src, self.dst, self.name = proxy, src, dst, name
+    def __init__(self, proxy: "WanProxy", conn: "_Conn", src: socket.socket, dst: socket.socket, name: str):
+        self.proxy, self.conn, self.src, self.dst, self.name = proxy, conn, src, dst, name
         self.queue: collections.deque[tuple[float, bytes]] = collections.deque()
+        self.queued_bytes = 0
         self.cv = threading.Condition()
         self.closed = False
         self.last_due = 0.0
@@ -63,7 +68,11 @@ class _Pipe:
                 self.last_due = due
                 with self.cv:
                     self.queue.append((due, data))
-                    self.cv.notify()
+                    self.queued_bytes += len(data)
+                    self.cv.notify_all()
+                    # backpressure: stop reading while the link holds this much (TCP's window closes)
+                    while self.queued_bytes > p.max_queue_bytes and not self.closed:
+                        self.cv.wait(0.5)
                 p.count("bytes", len(data))
         except OSError:
             pass
@@ -86,17 +95,19 @@ class _Pipe:
                         self.cv.wait(min(wait, 0.5))
                         continue
                     self.queue.popleft()
+                    self.queued_bytes -= len(data)
+                    self.cv.notify_all()
                 if not data:
                     try:
                         self.dst.shutdown(socket.SHUT_WR)
                     except OSError:
                         pass
+                    self.conn.pipe_done(clean=True)
                     return
                 self.dst.sendall(data)
         except OSError:
             pass
-        finally:
-            self.proxy._pipe_done(self)
+        self.conn.pipe_done(clean=False)  # the peer is gone: the whole connection ends
 
     def close(self) -> None:
         with self.cv:
@@ -104,11 +115,54 @@ class _Pipe:
             self.cv.notify_all()
 
 
+class _Conn:
+    """One proxied connection: two sockets, a pipe each way. Closed (both sockets, both pipes) once
+    both directions have ended, or at once when a write fails (the peer is gone)."""
+
+    def __init__(self, proxy: "WanProxy", client: socket.socket, upstream: socket.socket):
+        self.proxy, self.client, self.upstream = proxy, client, upstream
+        self.up = _Pipe(proxy, self, client, upstream, "up")
+        self.down = _Pipe(proxy, self, upstream, client, "down")
+        self.lock = threading.Lock()
+        self.ended = 0
+        self.is_closed = False
+
+    def start(self) -> None:
+        self.up.start()
+        self.down.start()
+
+    def pipe_done(self, clean: bool) -> None:
+        with self.lock:
+            self.ended += 1
+            last = self.ended >= 2
+        if last or not clean:
+            self.close()
+
+    def close(self) -> None:
+        with self.lock:
+            if self.is_closed:
+                return
+            self.is_closed = True
+        self.up.close()
+        self.down.close()
+        for s in (self.client, self.upstream):
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            s.close()
+        self.proxy._forget(self)
+
+
 class WanProxy:
     def __init__(self, listen: tuple[str, int], target: tuple[str, int], delay_ms: float = 0.0,
-                 jitter_ms: float = 0.0, rate_kbps: float = 0.0, seed: int = 0):
+                 jitter_ms: float = 0.0, rate_kbps: float = 0.0, seed: int = 0, max_connections: int = 64,
+                 max_queue_bytes: int = 8 << 20):
         if delay_ms < 0 or jitter_ms < 0 or rate_kbps < 0:
             raise ValueError("delay, jitter and rate must be >= 0")
+        if max_connections < 1 or max_queue_bytes < 65536:
+            raise ValueError("max_connections must be >= 1 and max_queue_bytes >= 65536")
+        self.max_connections, self.max_queue_bytes = int(max_connections), int(max_queue_bytes)
         self.target = target
         self.delay_ms, self.jitter_ms = float(delay_ms), float(jitter_ms)
         self.rate_bps = float(rate_kbps) * 1000.0
@@ -119,7 +173,7 @@ class WanProxy:
         self.stop_event = threading.Event()
         self.cut_event = threading.Event()
         self.lock = threading.Lock()
-        self.conns: list[tuple[socket.socket, socket.socket, _Pipe, _Pipe]] = []
+        self.conns: list[_Conn] = []
         self.counters = collections.Counter()
         self.thread = threading.Thread(target=self._accept, name="wan-proxy", daemon=True)
 
@@ -141,9 +195,13 @@ class WanProxy:
                 continue
             except OSError:
                 break
-            if self.cut_event.is_set():
+            with self.lock:
+                full = len(self.conns) >= self.max_connections
+            if self.cut_event.is_set() or full:
                 client.close()
                 self.count("refused")
+                if full:
+                    log.warning("refused a connection: %d open (--max-connections)", self.max_connections)
                 continue
             try:
                 upstream = socket.create_connection(self.target, timeout=5)
@@ -156,29 +214,27 @@ class WanProxy:
             client.settimeout(None)
             for s in (client, upstream):
                 s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            a = _Pipe(self, client, upstream, "up")
-            b = _Pipe(self, upstream, client, "down")
+            conn = _Conn(self, client, upstream)
             with self.lock:
-                self.conns.append((client, upstream, a, b))
+                self.conns.append(conn)
                 self.counters["connections"] += 1
-            a.start()
-            b.start()
+            conn.start()
 
-    def _pipe_done(self, pipe: _Pipe) -> None:
-        pass  # sockets are closed by cut()/stop() or when both sides end
+    @property
+    def open_connections(self) -> int:
+        with self.lock:
+            return len(self.conns)
+
+    def _forget(self, conn: _Conn) -> None:
+        with self.lock:
+            if conn in self.conns:
+                self.conns.remove(conn)
 
     def _close_all(self) -> None:
         with self.lock:
-            conns, self.conns = self.conns, []
-        for client, upstream, a, b in conns:
-            a.close()
-            b.close()
-            for s in (client, upstream):
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-                s.close()
+            conns = list(self.conns)
+        for conn in conns:
+            conn.close()
 
     def cut(self) -> None:
         """Drop every connection and refuse new ones (a link outage)."""
@@ -208,11 +264,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jitter-ms", type=float, default=0.0, help="extra uniform random delay 0..J [ms]")
     p.add_argument("--rate-kbps", type=float, default=0.0, help="bandwidth limit per direction [kbit/s], 0 = none")
     p.add_argument("--seed", type=int, default=0, help="seed of the jitter")
+    p.add_argument("--max-connections", type=int, default=64, help="connections open at once; more are refused")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname).1s %(name)s: %(message)s")
     try:
-        proxy = WanProxy(args.listen, args.target, args.delay_ms, args.jitter_ms, args.rate_kbps, args.seed).start()
+        proxy = WanProxy(args.listen, args.target, args.delay_ms, args.jitter_ms, args.rate_kbps, args.seed,
+                         max_connections=args.max_connections).start()
     except (OSError, ValueError) as exc:
         print(f"t2h wan-proxy: {exc}", file=sys.stderr)
         return 2
