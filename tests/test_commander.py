@@ -29,6 +29,7 @@ from .util import (
     put,
     settle,
     speed_of,
+    stamped_since,
     states,
     wait_until,
 )
@@ -219,9 +220,13 @@ def _cli(router: str, *args: str) -> tuple[int, str]:
 def test_estop_cli(commander, op, watch, router):
     arm_deadman(op, watch, linear_mps=(0.03, 0.0, 0.0))
     rc, out = _cli(router)
+    answered_ns = time.time_ns()
     assert rc == 0, out
     assert "estop=True" in out and "mode=estop" in out
-    assert watch.last().estop
+    # the commander answered once the E-stop was engaged: every state it published after the answer
+    # shows it (a state published just before may still be on its way when the CLI returns)
+    after = stamped_since(watch, answered_ns, span_ms=50, what="robot states after the E-stop answer")
+    assert after and all(s.estop and s.mode == "estop" for s in after), after[:3]
     a = settle(watch, 0.3)
     assert a.position_m == settle(watch, 0.3).position_m
     rc, out = _cli(router, "--reset", "--reason", "operator checked the cell")
