@@ -171,8 +171,9 @@ def test_workspace_box(commander_factory, op, watch):
                       "commander.safety.workspace_min_m=[0.3,-0.3,0.1]", "commander.safety.workspace_max_m=[0.7,0.3,0.5]")
     arm_deadman(op, watch, linear_mps=(0.05, 0.08, 0.08))
     wait_until(lambda: watch.last().workspace_limited, timeout=5, what="workspace_limited")
-    time.sleep(0.8)
-    s = watch.last()
+    # sliding along the wall in x: judged on the commander's own states (a stalled loop on a loaded
+    # machine integrates less in the test's 0.8 s than the clock shows)
+    s = wait_until(lambda: (s := watch.last()).position_m[0] > 0.53 and s, timeout=10, what="sliding along the wall")
     assert s.mode == "teleop" and s.workspace_limited
     assert s.position_m[1] <= 0.3 + 1e-3 and s.position_m[2] <= 0.5 + 1e-3, s.position_m
     assert s.position_m[1] > 0.295 and s.position_m[2] > 0.495  # it got to the wall...
@@ -320,9 +321,11 @@ def test_operator_open_wins_and_disables_tightening_until_next_grasp(commander_f
         o = settle(watch, 0.2)
         assert o.grasped and o.gripper_width_m > t.gripper_width_m  # still touching, but opened
         tighten(grasp_id=1)
+        # the reason is this request's own (the earlier grasp-7 request left "tighten ignored: grasp_id 7 ...")
+        wait_until(lambda: "tighten ignored: operator opened the gripper" in watch.last().message, timeout=5,
+                   what="the request ignored: autonomy disabled")
         after = settle(watch, 0.4)
         assert after.gripper_width_m == o.gripper_width_m and not after.autonomy_allowed
-        assert "tighten ignored" in after.message
 
         # The next grasp re-allows it.
         force["n"] = 0.0
@@ -358,7 +361,8 @@ def test_tightening_is_refused_while_the_operator_drives_the_gripper(commander_f
         v = speed_of(watch.since(t), "gripper_width_m")
         assert -0.0055 < v < -0.0025, v
         assert watch.last().gripper_speed_mps == pytest.approx(-0.005)
-        assert "operator is driving" in watch.last().message or watch.last().message.startswith("tighten ignored")
+        wait_until(lambda: watch.last().message == "tighten ignored: operator is driving the gripper", timeout=5,
+                   what="the tightening ignored while the operator drives")
     finally:
         stop.set()
         th.join(2)
@@ -426,8 +430,8 @@ def test_process_survives_garbage_and_stops_on_sigterm(router, zsession, tmp_pat
     out = proc.output()
     assert rc == 0, out
     assert "dropped bad payload" in out
-    time.sleep(0.3)
-    last = watch.last()
+    # its last publication (may still be on its way through the router when the process has exited)
+    last = wait_until(lambda: (s := watch.last()).mode == "stopped" and s, timeout=5, what="the final stopped state")
     watch.close()
     assert len(watch.items) > n_before
     assert last.mode == "stopped", last
@@ -451,7 +455,10 @@ def test_process_sigterm_while_moving_publishes_stopped(router, zsession, tmp_pa
         if proc.alive():
             proc.stop(signal.SIGKILL)
     assert rc == 0, proc.output()
-    time.sleep(0.3)
+    # the final state and, published after it, the final command (still on their way through the
+    # router when the process has exited)
+    wait_until(lambda: watch.last().mode == "stopped", timeout=5, what="the final stopped state")
+    wait_until(lambda: not cmds.last().deadman, timeout=5, what="the final command")
     watch.close(), cmds.close()
     last = watch.last()
     assert last.mode == "stopped" and last.linear_mps == (0.0, 0.0, 0.0) and last.gripper_speed_mps == 0.0
@@ -498,7 +505,8 @@ def test_old_stamped_samples_count_as_missing_when_stamp_checking_is_on(commande
         wait_until(lambda: watch.last() is not None, what="robot state")
         send(50, 1.0, False)
         send(100, 1.0, True)  # a burst of 1 s old samples, as after a WAN stall: not commands
-        assert svc.core.counts["old_samples_dropped"] >= 140
+        # counted by the commander's own cycle (its input queue may still hold the last ones)
+        wait_until(lambda: svc.core.counts["old_samples_dropped"] >= 140, timeout=5, what="the old samples counted")
         assert watch.last().mode in ("idle", "watchdog") and all(abs(v) < 1e-9 for v in watch.last().linear_mps)
         send(30, 0.0, False)
         send(60, 0.0, True)  # fresh samples drive as usual

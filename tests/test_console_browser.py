@@ -157,8 +157,11 @@ def test_the_plot_moves_when_the_operator_squeezes_the_plum(page, system):
         record("squeeze_to_plot_s", time.monotonic() - t0)
         after = page.locator("#plot").screenshot()
         assert before != after
-        assert max(m.amplitude for m in feedback.msgs()) > 0.2  # what Zenoh carried, not just the page
-        assert float(page.inner_text("#robot-width")) < 1000 * system.start_width_m - 1.0
+        # what Zenoh carried, not just the page (the test's own subscriber may lag the page's stream)
+        wait_until(lambda: any(m.amplitude > 0.2 for m in feedback.msgs()), timeout=10, what="the feedback on Zenoh")
+        # the robot's width comes on a stream of its own, which may lag the feedback's
+        wait_js(page, f"Number(document.getElementById('robot-width').textContent) < {1000 * system.start_width_m - 1.0}",
+                timeout_ms=10_000)
         time.sleep(1.0)  # a second of the squeeze on the plot
         OUT.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(OUT / "console.png"), full_page=True)

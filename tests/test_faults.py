@@ -32,7 +32,7 @@ from t2h.schemas import keys
 from t2h.schemas.codec import decode
 from t2h.schemas.messages import CalibrationStatus
 
-from .util import SPEED, Collector, LoopOperator, LoopWatch, SimLoop, loop_running, wait_until
+from .util import SPEED, Collector, LoopOperator, LoopWatch, SimLoop, loop_running, stamped_since, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(1500)]
 ROBOT = "panda"
@@ -151,10 +151,10 @@ def one_fault(name: str, loop: SimLoop, w: LoopWatch, op: LoopOperator) -> dict:
     if "carries_on" in effects:
         # teleoperation and feel go on without the autonomy
         t1 = time.time_ns()
-        time.sleep(1.0)
-        r = w.robot.last()
-        assert r.header.stamp_ns > t1 and r.grasped, "the commander goes on without the autonomy"
-        assert max(h.amplitude for h in op.app.haptics("right") if h.kernel_ns and h.kernel_ns >= t1) > 0.2
+        after = stamped_since(w.robot, t1, span_ms=1000, timeout=20, what="robot states without the autonomy")
+        assert after[-1].grasped, "the commander goes on without the autonomy"
+        wait_until(lambda: any(h.amplitude > 0.2 for h in op.app.haptics("right") if h.kernel_ns and h.kernel_ns >= t1),
+                   timeout=10, what="the feel going on without the autonomy")
     if "arm_by_log" in effects:
         time.sleep(1.0)
     before = [m for m in w.robot.msgs() if m.header.stamp_ns <= t_kill]

@@ -284,7 +284,9 @@ def test_arm_stops_when_operator_commands_stop(franky_commander, trace, op, watc
     is tested with the kinematic backend and through the bridge.)"""
     s0 = arm_deadman(op, watch, linear_mps=(0.0, 0.0, -0.03))
     trace.wait_robot(0.4)
-    assert watch.last().mode == "teleop" and watch.last().position_m[2] < s0.position_m[2] - 0.005
+    # the published states lag the backend the trace reads in-process: judged on them
+    wait_until(lambda: (s := watch.last()).mode == "teleop" and s.position_m[2] < s0.position_m[2] - 0.005,
+               timeout=30, what="the published state moving down")
     wall_last = op.pause()
     hit = wait_until(lambda: watch.first_since(wall_last, lambda s: s.mode == "watchdog"), timeout=30,
                      what="watchdog")
@@ -344,7 +346,8 @@ def test_commander_process_with_franky_backend_stops_on_sigterm(franky_sim, rout
         if proc.alive():
             proc.stop(signal.SIGKILL)
     assert rc == 0, proc.output()
-    time.sleep(0.3)
+    # its last publication (may still be on its way through the router when the process has exited)
+    wait_until(lambda: watch.last().mode == "stopped", timeout=5, what=lambda: f"the final stopped state (last {watch.last()})")
     watch.close()
     last = watch.last()
     assert last.mode == "stopped", last

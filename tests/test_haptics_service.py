@@ -46,21 +46,29 @@ class FrameSource:
         self.running.set()
         self.last_stamp_ns = 0
         self.seq = 0
+        self._lock = threading.Lock()  # a frame is made and published whole, or not at all, around pause()
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
 
     def _run(self):
         while not self._stop.wait(1.0 / self.fps):
-            if not self.running.is_set():
-                continue
-            img = self.gel.render(self.contact)
-            stamp = time.time_ns()
-            msg = TactileFrame(header=Header(seq=self.seq, stamp_ns=stamp, source="test"), sensor_id=self.sensor,
-                               height=60, width=80, data=img.tobytes())
-            self.pub.put(msg.encode())
-            self.seq += 1
-            self.last_stamp_ns = stamp
+            with self._lock:
+                if not self.running.is_set():
+                    continue
+                img = self.gel.render(self.contact)
+                stamp = time.time_ns()
+                msg = TactileFrame(header=Header(seq=self.seq, stamp_ns=stamp, source="test"), sensor_id=self.sensor,
+                                   height=60, width=80, data=img.tobytes())
+                self.pub.put(msg.encode())
+                self.seq += 1
+                self.last_stamp_ns = stamp
+
+    def pause(self) -> int:
+        """Stop publishing; the stamp of the last frame published (none follows it)."""
+        with self._lock:
+            self.running.clear()
+            return self.last_stamp_ns
 
     def press(self, depth_m):
         h = Header(seq=0, stamp_ns=0, source="test")
@@ -183,14 +191,13 @@ def test_stale_sensor_counts_zero_then_all_stale_gives_zero(haptics, sources, zs
     pressed = wait_until(lambda: (m := fb.last()).amplitude > 0.5 and m, what="pressed")
     # let the imprint settle (the press ramps over a few frames): 0.5 s of the service's feedback
     both_p = stamped_since(fb, pressed.header.stamp_ns, span_ms=500, what="feedback")[-1].p
-    sources["right"].running.clear()
+    sources["right"].pause()
     wait_until(lambda: fb.last().stale_sensors == ["right"], what="right flagged stale")
     one = fb.last()
     assert one.state == "active" and one.p == pytest.approx(both_p / 2, rel=0.35)  # right counts as p = 0
     assert set(one.frame_stamps_ns) == {"left"}
     wait_until(lambda: "right:stale" in haptics.health_message().flags, what="health flag")
-    sources["left"].running.clear()
-    last_frame_ns = max(s.last_stamp_ns for s in sources.values())
+    last_frame_ns = max(sources["left"].pause(), sources["right"].last_stamp_ns)
     wait_until(lambda: fb.last().state == "stale", what="all stale")
     max_age_ns = 100_000_000
     slack_ns = 30_000_000  # delivery of the last frame

@@ -275,6 +275,10 @@ def test_an_old_folder_recording_still_plays_through_the_replay_driver(router, z
     svc = SensorService(settings)
     with running(svc):
         wait_until(lambda: svc.stopping(), timeout=20, what="the replay to finish (loop off)")
+    # the last frames may still be on their way through the router when the service has finished
+    counts = lambda: {s: len(replayed.for_key(frame_key(s))) for s in ("left", "right")}  # noqa: E731
+    wait_until(lambda: min(counts().values()) >= n - 1, timeout=10,
+               what=lambda: f"the replayed frames received (of {n} each: {counts()})")
     replayed.close()
     for s in ("left", "right"):
         got = replayed.for_key(frame_key(s))

@@ -35,7 +35,7 @@ from t2h.services.runtime.service import open_session
 from t2h.services.sim import objects
 from t2h.services.sim.scene import make_scene
 
-from .util import Collector, Proc, commander_has_stream, free_port, wait_stamped, wait_until
+from .util import Collector, Proc, commander_has_stream, free_port, stamped_since, wait_stamped, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(280)]
 ROBOT = "panda"
@@ -180,8 +180,13 @@ def run_grape(zsession, router: str, tmp_path, pa: bool, speed: float = 1.0) -> 
             drive(op, robot, lambda: fb.last().amplitude >= GENTLE_AMPLITUDE, 30, "grasp feedback",
                   index_trigger=1.0)
             op.set()
-            wait_until(lambda: robot.last().gripper_speed_mps == 0.0, timeout=5, what="gripper stopped")
-            out.grip_at_release_n = obj.last().grip_force_n
+            stopped = wait_until(lambda: (r := robot.last()).gripper_speed_mps == 0.0 and r, timeout=5,
+                                 what="gripper stopped")
+            # the world's grip force once it has stepped on the stopped fingers: its newest state may
+            # still come from a robot state of the closing (a loaded machine lags 50-100 ms; the force
+            # grows ~3.5 N/s while closing, so that reading would be low)
+            out.grip_at_release_n = stamped_since(obj, stopped.header.stamp_ns, span_ms=100,
+                                                  what="the world after the stop")[-1].grip_force_n
             if GENTLE_WINDOW_N[0] <= out.grip_at_release_n <= GENTLE_WINDOW_N[1] or attempt == MAX_ATTEMPTS:
                 break
             drive(op, robot, lambda: robot.last().gripper_width_m >= start.width_m - 0.0005, 30, "opened",

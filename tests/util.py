@@ -34,15 +34,17 @@ ROOT = Path(__file__).resolve().parent.parent
 T2H = [sys.executable, "-m", "t2h"]
 
 
-def wait_until(pred: Callable[[], object], timeout: float = 10.0, interval: float = 0.02, what: str = "condition"):
-    """Poll ``pred`` until it returns something truthy; fail the test after ``timeout`` seconds."""
+def wait_until(pred: Callable[[], object], timeout: float = 10.0, interval: float = 0.02,
+               what: str | Callable[[], str] = "condition"):
+    """Poll ``pred`` until it returns something truthy; fail the test after ``timeout`` seconds.
+    ``what`` may be a callable, evaluated at the failure (to say what was seen by then)."""
     deadline = time.monotonic() + timeout
     while True:
         value = pred()
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
+            raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what() if callable(what) else what}")
         time.sleep(interval)
 
 
