@@ -103,7 +103,9 @@ def test_teleoperation_across_two_routers_over_mtls_with_delay(tmp_path):
         wait_until(lambda: at_operator.count(), timeout=40, what="robot state at the operator site")
         assert proxy.counters["connections"] >= 1 and proxy.counters["bytes"] > 0
         # the operator router says which router it is linked to (the robot site's, by its id)
-        robot_zid = re.search(r"router (\w+) listening on", procs[0].output()).group(1)
+        # (a router routes before zenoh.open has returned to it: its "listening" line may come later)
+        robot_zid = wait_until(lambda: re.search(r"router (\w+) listening on", procs[0].output()), timeout=10,
+                               what="the robot router's listening line").group(1)
         wait_until(lambda: f"linked to router {robot_zid}" in procs[1].output(), timeout=10,
                    what="the operator router logging its link")
         time.sleep(1.0)
