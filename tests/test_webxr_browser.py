@@ -33,7 +33,7 @@ from t2h.schemas import keys
 from t2h.schemas.messages import ControllerState, HapticFeedback, Health, RobotState
 from t2h.services.command.quest_bridge.tls import fingerprint_sha256
 
-from .util import CHROMIUM, CHROMIUM_ARGS, LOADED_WATCHDOG_MS, ROOT, Collector, SimStack, free_port, wait_until
+from .util import CHROMIUM, CHROMIUM_ARGS, LOADED_WATCHDOG_MS, ROOT, Collector, SimStack, free_port, sigstop, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
@@ -336,8 +336,7 @@ def test_a_stalled_bridge_leaves_the_controller_vibrating_one_pulse_at_most(page
     # stop it right after a pulse reached the page (so that it stops mid-vibration)
     wait_until(lambda: (c := page.evaluate("window.__fakeXR.calls")) and c[-1][1] > 0 and
                time.time() - c[-1][0] / 1000 < 0.03, 20, interval=0.005, what="the controller vibrating")
-    bridge.p.send_signal(signal.SIGSTOP)
-    t_stop = time.time()  # it runs no more code from here on
+    t_stop = sigstop(bridge.pid)  # it runs no more code from here on
     try:
         time.sleep(1.0)
         calls, received = page.evaluate("[window.__fakeXR.calls.slice(), window.t2hWebxr.received.slice()]")

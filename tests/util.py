@@ -82,6 +82,26 @@ class Proc:
         return self.log_path.read_text(errors="replace") if self.log_path else ""
 
 
+def sigstop(pid: int, timeout: float = 5.0) -> float:
+    """SIGSTOP ``pid`` and wait until every one of its threads is stopped; the wall-clock time then
+    (it runs no more code after it). kill() returns once the signal is queued: a thread running on
+    another core may still run for a few ms, and a message it stamps meanwhile is not "before the stop"."""
+    os.kill(pid, signal.SIGSTOP)
+
+    def all_stopped() -> bool:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                stat = (task / "stat").read_text()
+            except OSError:
+                continue  # a thread that ended meanwhile
+            if stat.rpartition(")")[2].split()[0] not in ("T", "t"):
+                return False
+        return True
+
+    wait_until(all_stopped, timeout=timeout, interval=0.001, what=f"every thread of {pid} stopped")
+    return time.time()
+
+
 # ---- the command path, test side (commander, franky-sim and command-loop tests) ----------------------
 ROBOT = "panda"
 #: Tests that are not about the watchdog widen it so that a loaded machine (several test suites at
