@@ -34,6 +34,31 @@ def _state_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
 
 
+@pytest.fixture(autouse=True)
+def _scheduling_unchanged():
+    """No test leaves the test process's threads on another scheduling policy than it found them:
+    every process a later test starts would inherit it (libfranka's Robot() once left the main thread
+    at SCHED_FIFO 99, and the browsers of later tests spun at that priority). Put back, then failed."""
+    def policies() -> dict[int, tuple[int, int]]:
+        out = {}
+        for t in os.listdir(f"/proc/{os.getpid()}/task"):
+            try:
+                out[int(t)] = (os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
+            except OSError:
+                pass  # a thread that ended meanwhile
+        return out
+
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    yield
+    changed = {t: p for t, p in policies().items() if p != before}
+    for t in changed:
+        try:
+            os.sched_setscheduler(t, before[0], os.sched_param(before[1]))
+        except OSError:
+            pass
+    assert not changed, f"threads of the test process left on another scheduling policy (tid: (policy, priority)): {changed}"
+
+
 @pytest.fixture
 def router():
     """A Zenoh router listening on 127.0.0.1:<free port>; yields its endpoint string."""

@@ -328,6 +328,17 @@ def test_motion_runs_out_by_itself_when_the_commander_stops_issuing(franky_sim):
         b.close()
 
 
+def thread_policies(pid: int) -> dict[int, int]:
+    """tid -> scheduling policy of every thread of ``pid`` (os.SCHED_OTHER, os.SCHED_FIFO, ...)."""
+    out = {}
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(t)] = os.sched_getscheduler(int(t))
+        except OSError:
+            pass  # ended meanwhile
+    return out
+
+
 def test_commander_process_with_franky_backend_stops_on_sigterm(franky_sim, router, zsession, tmp_path):
     env = {"T2H_ZENOH__CONNECT": f'["{router}"]'}
     proc = Proc(["commander", "--set", "commander.backend=franky", "--set", f"commander.franky.host={franky_sim.host}",
@@ -340,6 +351,10 @@ def test_commander_process_with_franky_backend_stops_on_sigterm(franky_sim, rout
         assert watch.last().backend == "franky"
         s0 = arm_deadman(op, watch, linear_mps=(-0.03, 0.0, 0.0))
         wait_until(lambda: watch.last().position_m[0] < s0.position_m[0] - 0.005, timeout=60, what="moving")
+        # realtime = ignore (the default): no thread of the commander runs at a real-time policy
+        # (libfranka's Robot() raises its calling thread to SCHED_FIFO 99 when it may, as root here)
+        assert thread_policies(proc.pid) and set(thread_policies(proc.pid).values()) == {os.SCHED_OTHER}, \
+            thread_policies(proc.pid)
         rc = proc.stop(signal.SIGTERM, timeout=20)
     finally:
         op.close()

@@ -20,6 +20,7 @@ franky is imported only when this backend connects, so the rest of T2H runs with
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -195,6 +196,39 @@ class _GripperWorker:
                                          True, float(st.max_width) or 0.08, float(st.time.to_sec()))
 
 
+class _KeepScheduling:
+    """libfranka's ``Robot()`` moves the calling thread to SCHED_FIFO priority 99 whenever it may (root,
+    or an rtprio limit), with ``RealtimeConfig.Ignore`` too. Every thread and process that thread
+    starts afterwards inherits it: a commander's Python threads, or, in a test process, every service
+    and browser started later (on 2 cores two spinning FIFO-99 processes starved everything else).
+    With ``realtime = "ignore"`` the calling thread gets its own policy back; ``"enforce"`` (a
+    PREEMPT_RT kernel, a real robot) keeps libfranka's choice, as libfranka intends."""
+
+    def __init__(self, keep: bool):
+        self.keep = keep and hasattr(os, "sched_getscheduler")
+        self.saved: tuple[int, int] | None = None
+
+    def __enter__(self) -> "_KeepScheduling":
+        if self.keep:
+            try:
+                self.saved = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            except OSError:
+                self.saved = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.saved is None:
+            return
+        try:
+            now = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            if now != self.saved:
+                os.sched_setscheduler(0, self.saved[0], os.sched_param(self.saved[1]))
+                log.info("franky: libfranka raised this thread to scheduling policy %d priority %d; restored "
+                         "policy %d priority %d (realtime = ignore)", *now, *self.saved)
+        except OSError as exc:
+            log.warning("franky: could not restore this thread's scheduling policy: %s", exc)
+
+
 class FrankyBackend(Backend):
     name = "franky"
     config_model = FrankyConfig
@@ -229,8 +263,9 @@ class FrankyBackend(Backend):
         c = self.cfg
         rt = franky.RealtimeConfig.Enforce if c.realtime == "enforce" else franky.RealtimeConfig.Ignore
         try:
-            self.robot = franky.Robot(c.host, realtime_config=rt, default_torque_threshold=c.torque_threshold_nm,
-                                      default_force_threshold=c.force_threshold_n)
+            with _KeepScheduling(c.realtime == "ignore"):
+                self.robot = franky.Robot(c.host, realtime_config=rt, default_torque_threshold=c.torque_threshold_nm,
+                                          default_force_threshold=c.force_threshold_n)
             self.robot.relative_dynamics_factor = c.relative_dynamics_factor
             if self.robot.has_errors:
                 self.robot.recover_from_errors()
@@ -241,7 +276,8 @@ class FrankyBackend(Backend):
                                "(FCI enabled in Desk? brakes open? right address? see docs/franka.md)") from None
         if c.gripper:
             try:
-                hand = franky.Gripper(c.host)
+                with _KeepScheduling(c.realtime == "ignore"):
+                    hand = franky.Gripper(c.host)
             except Exception as exc:
                 raise BackendError(f"cannot connect to the Franka Hand at {c.host}: {type(exc).__name__}: {exc} "
                                    "(set commander.franky.gripper=false to run without it)") from None
