@@ -36,27 +36,20 @@ def _state_dir(tmp_path, monkeypatch):
 
 @pytest.fixture(autouse=True)
 def _scheduling_unchanged():
-    """No test leaves the test process's threads on another scheduling policy than it found them:
-    every process a later test starts would inherit it (libfranka's Robot() once left the main thread
-    at SCHED_FIFO 99, and the browsers of later tests spun at that priority). Put back, then failed."""
-    def policies() -> dict[int, tuple[int, int]]:
-        out = {}
-        for t in os.listdir(f"/proc/{os.getpid()}/task"):
-            try:
-                out[int(t)] = (os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
-            except OSError:
-                pass  # a thread that ended meanwhile
-        return out
+    """No test leaves the test's own thread (the one that starts the processes of later tests) on
+    another scheduling policy than it found it: every process started from it afterwards would
+    inherit it (libfranka's Robot() once left it at SCHED_FIFO 99, and the browsers of later tests
+    spun at that priority). Put back, then failed. Threads of libraries that choose their own policy
+    (Zenoh's shared-memory watchdogs run at SCHED_FIFO 1) pass nothing on to the processes we start."""
+    def policy() -> tuple[int, int]:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
 
-    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    before = policy()
     yield
-    changed = {t: p for t, p in policies().items() if p != before}
-    for t in changed:
-        try:
-            os.sched_setscheduler(t, before[0], os.sched_param(before[1]))
-        except OSError:
-            pass
-    assert not changed, f"threads of the test process left on another scheduling policy (tid: (policy, priority)): {changed}"
+    after = policy()
+    if after != before:
+        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
+    assert after == before, f"the test left its thread on scheduling (policy, priority) {after}, not {before}"
 
 
 @pytest.fixture
