@@ -134,16 +134,16 @@ def main(argv: list[str] | None = None) -> int:
         while not stop.wait(min(0.25, period_s)):
             if time.monotonic() >= next_beat:
                 next_beat = time.monotonic() + period_s
-                routers = sorted(str(z) for z in session.info.routers_zid())
-                for z in sorted(set(routers) - linked):
+                now = {str(z) for z in session.info.routers_zid()}
+                for z in sorted(now - linked):
                     log.info("linked to router %s", z)
-                for z in sorted(linked - set(routers)):
+                for z in sorted(linked - now):
                     log.warning("link to router %s lost", z)
-                linked = set(routers)
+                linked = now
                 if not health:
                     continue
                 try:
-                    health.beat({"service": "router", "zid": str(session.zid()), "routers": routers,
+                    health.beat({"service": "router", "zid": str(session.zid()), "routers": sorted(now),
                                  "uptime_s": round(time.monotonic() - t0, 1)})
                 except OSError as exc:  # the router keeps routing; the healthcheck will say it
                     log.warning("cannot write the health file %s: %s", health.path, exc)
